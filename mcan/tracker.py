@@ -1,0 +1,422 @@
+"""The multiscale trajectory tracker (paper section III-B, III-C) and the single-scale baseline.
+
+Per time step, with odometry ``v`` (m/step) and ``w`` (rad/step):
+
+1. **Head direction** (III-C): the 360-neuron ring is shifted by ``w`` (in neurons,
+   ``w * n / 2 pi``) and its heading decoded by circular mean.
+2. **Scale selection** (III-B): the step goes to the sheet with the smallest scale ``s`` (m per
+   neuron) such that ``v <= s``, or the largest sheet if ``v`` exceeds every scale. Only that
+   sheet moves, by ``v / s`` neurons along the decoded heading; the others hold still.
+3. **Decoding and wraparound buffers**: the moved sheet's bump position is decoded per axis by
+   circular mean (eq. 8). The wraparound buffer of each sheet and axis counts edge crossings by
+   unwrapping the decoded motion (a jump of more than ``N / 2`` neurons is a wrap), so the
+   position never resets when a bump crosses an edge.
+4. **Position**: ``p = p0 + sum_k s_k (decoded_k + N wraps_k - decoded_k(0))``.
+
+With ``compensate_gain`` the commanded shifts of ring and sheets are passed through the inverse
+of each network's measured motion gain (:mod:`mcan.calibration`), so the bump moves by the
+desired amount; the network dynamics are those of the paper either way.
+
+The single-scale baseline is the same tracker with one 200 x 200 sheet at 1 m per neuron.
+
+:class:`Tracker` offers a streaming API (:meth:`Tracker.step`, one ``(v, w)`` at a time) and a
+batch runner (:meth:`Tracker.run`); both execute the same compiled step function.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numba
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from mcan.calibration import GainTable, measure_gain, settled_bump
+from mcan.drive import validate_velocities
+from mcan.errors import ConfigError, NetworkCollapseError, TrajectoryError
+from mcan.network import _decode_axis_window, bbox_of, excitation_kernel, sheet_iterate_local
+from mcan.params import NetworkParams
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["Pose", "TrackResult", "Tracker", "TrackerConfig"]
+
+#: Default parameters of the 2-D sheets and the head-direction ring (see conf/network/ for the
+#: tuned sets and how they were produced).
+DEFAULT_SHEET = NetworkParams(activation_radius=4, excitation_radius=2, gamma=0.5, phi=2e-3, iterations=2)
+DEFAULT_RING = NetworkParams(activation_radius=4, excitation_radius=3, gamma=3.0, phi=5e-3, iterations=2)
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Architecture of a tracker.
+
+    Attributes
+    ----------
+    scales:
+        Metres per neuron of each sheet, increasing (paper: 0.25, 1, 4, 16).
+    size:
+        Neurons per axis of each (square) sheet (paper: 100; single-scale baseline: 200).
+    sheet, ring:
+        Parameters of the sheets and of the head-direction ring.
+    ring_neurons:
+        Neurons of the head-direction ring (paper: 360, one per degree).
+    compensate_gain:
+        Invert each network's measured motion gain (see :mod:`mcan.calibration`).
+    max_speed:
+        Largest expected speed (m/step): sets the range over which the sheets' gain is measured.
+    max_turn:
+        Largest expected heading change (rad/step): range of the ring's gain measurement
+        (capped at half the ring). Odometry derived from poses has heading spikes of up to
+        pi while the vehicle stands nearly still, so the default covers the whole range.
+    settle_iterations:
+        Updates at rest applied to the initial bumps before the first step.
+    """
+
+    scales: tuple[float, ...] = (0.25, 1.0, 4.0, 16.0)
+    size: int = 100
+    sheet: NetworkParams = field(default_factory=lambda: DEFAULT_SHEET)
+    ring: NetworkParams = field(default_factory=lambda: DEFAULT_RING)
+    ring_neurons: int = 360
+    compensate_gain: bool = True
+    max_speed: float = 20.0
+    max_turn: float = math.pi
+    settle_iterations: int = 50
+
+    def __post_init__(self) -> None:
+        scales = tuple(float(s) for s in self.scales)
+        if not scales:
+            raise ConfigError("tracker: scales must hold at least one scale (m per neuron)")
+        if any(not math.isfinite(s) or s <= 0 for s in scales):
+            raise ConfigError(f"tracker: every scale must be a positive number of metres per neuron, got {scales}")
+        if any(b <= a for a, b in zip(scales, scales[1:], strict=False)):
+            raise ConfigError(f"tracker: scales must be strictly increasing, got {scales}")
+        object.__setattr__(self, "scales", scales)
+        for name, lo, hi in (("size", 8, 4096), ("ring_neurons", 16, 36000), ("settle_iterations", 0, 10000)):
+            val = getattr(self, name)
+            if isinstance(val, bool) or not isinstance(val, int) or not lo <= val <= hi:
+                raise ConfigError(f"tracker: {name} must be an integer in [{lo}, {hi}], got {val!r}")
+        for name in ("sheet", "ring"):
+            if not isinstance(getattr(self, name), NetworkParams):
+                raise ConfigError(f"tracker: {name} must be NetworkParams, got {type(getattr(self, name)).__name__}")
+        if 2 * self.sheet.excitation_radius + 1 > self.size:
+            raise ConfigError(f"tracker: excitation radius {self.sheet.excitation_radius} too large for size {self.size}")
+        for name in ("max_speed", "max_turn"):
+            val = getattr(self, name)
+            if not (isinstance(val, int | float) and math.isfinite(val) and val > 0):
+                raise ConfigError(f"tracker: {name} must be a positive number, got {val!r}")
+
+    @classmethod
+    def multiscale(cls, **kw: Any) -> TrackerConfig:
+        """The paper's MCAN: four 100 x 100 sheets at 0.25, 1, 4 and 16 m per neuron."""
+        return cls(**{"scales": (0.25, 1.0, 4.0, 16.0), "size": 100, **kw})
+
+    @classmethod
+    def single_scale(cls, **kw: Any) -> TrackerConfig:
+        """The paper's baseline: one 200 x 200 sheet at 1 m per neuron."""
+        return cls(**{"scales": (1.0,), "size": 200, **kw})
+
+    def with_params(self, *, sheet: NetworkParams | None = None, ring: NetworkParams | None = None) -> TrackerConfig:
+        """A copy with other network parameters."""
+        return replace(self, sheet=sheet or self.sheet, ring=ring or self.ring)
+
+    @property
+    def max_sheet_shift(self) -> float:
+        """Largest shift (neurons/step) a sheet receives for speeds up to ``max_speed``."""
+        s = self.scales
+        return max([self.max_speed / s[-1], *[1.0] * (len(s) > 1)])
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Estimate after one step: position (m), heading (rad) and the sheet that moved."""
+
+    x: float
+    y: float
+    heading: float
+    scale_index: int
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """Per-step estimates of a whole drive.
+
+    Attributes
+    ----------
+    x, y, heading:
+        Estimated pose, shape ``(T + 1,)``; index 0 is the start pose.
+    scale_index:
+        Index of the sheet that moved at each step, shape ``(T,)``.
+    wraps:
+        Wraparound buffers after each step, shape ``(T, n_scales, 2)`` (columns = x, rows = y).
+    """
+
+    x: FloatArray
+    y: FloatArray
+    heading: FloatArray
+    scale_index: NDArray[np.int8]
+    wraps: NDArray[np.int32]
+
+    @property
+    def xy(self) -> FloatArray:
+        """Estimated positions, shape ``(T + 1, 2)``."""
+        return np.column_stack((self.x, self.y))
+
+
+# --------------------------------------------------------------------------------------------
+# compiled step
+# --------------------------------------------------------------------------------------------
+@numba.njit(cache=True)
+def _compensate(d: float, tab_d: FloatArray, tab_c: FloatArray) -> float:
+    if tab_d.size < 2:
+        return d
+    mag = np.interp(abs(d), tab_d, tab_c)
+    return mag if d >= 0 else -mag
+
+
+@numba.njit(cache=True)
+def _run_steps(
+    v: FloatArray, w: FloatArray, t0: int,
+    ring_x: FloatArray, ring_bb: NDArray[np.int64], ring_kr: FloatArray, ring_kc: FloatArray,
+    ring_gamma: float, ring_phi: float, ring_iters: int, ring_work: FloatArray,
+    ring_tab_d: FloatArray, ring_tab_c: FloatArray,
+    sheets: FloatArray, bbs: NDArray[np.int64], kern: FloatArray,
+    gamma: float, phi: float, iters: int, work: FloatArray,
+    tab_d: FloatArray, tab_c: FloatArray,
+    scales: FloatArray, dec: FloatArray, dec0: FloatArray, wraps: NDArray[np.int64],
+    origin: FloatArray,
+    out_x: FloatArray, out_y: FloatArray, out_h: FloatArray,
+    out_scale: NDArray[np.int8], out_wraps: NDArray[np.int32],
+) -> tuple[int, int]:
+    """Run ``len(v)`` tracker steps; returns ``(status, failed_step)`` (status 0 = ok,
+    1 = ring collapsed, 2 + k = sheet k collapsed)."""
+    n_ring = ring_x.shape[1]
+    n = sheets.shape[1]
+    m = scales.size
+    for t in range(v.size):
+        # 1. head direction ring
+        cmd = _compensate(w[t] * n_ring / (2.0 * math.pi), ring_tab_d, ring_tab_c) / ring_iters
+        for _ in range(ring_iters):
+            if not sheet_iterate_local(ring_x, ring_bb, cmd, 0.0, ring_gamma, ring_phi, ring_kr, ring_kc, ring_work):
+                return 1, t0 + t
+        ring_pos = _decode_axis_window(ring_x, ring_bb, 1)
+        dh = (ring_pos - origin[3] + n_ring / 2.0) % n_ring - n_ring / 2.0
+        heading = origin[2] + origin[4] + dh * 2.0 * math.pi / n_ring
+        origin[4] += dh * 2.0 * math.pi / n_ring
+        origin[3] = ring_pos
+        # 2. scale selection
+        k = m - 1
+        for j in range(m):
+            if v[t] <= scales[j]:
+                k = j
+                break
+        # 3. move the selected sheet along the decoded heading
+        d = v[t] / scales[k]
+        cx = _compensate(d * math.cos(heading), tab_d, tab_c) / iters
+        cy = _compensate(d * math.sin(heading), tab_d, tab_c) / iters
+        sheet = sheets[k]
+        bb = bbs[k]
+        for _ in range(iters):
+            if not sheet_iterate_local(sheet, bb, cx, cy, gamma, phi, kern, kern, work):
+                return 2 + k, t0 + t
+        # 4. decode + wraparound buffers
+        for axis in range(2):
+            new = _decode_axis_window(sheet, bb, 1 - axis)  # axis 0 -> x (columns), 1 -> y (rows)
+            delta = new - dec[k, axis]
+            if delta > n / 2.0:
+                wraps[k, axis] -= 1
+            elif delta < -n / 2.0:
+                wraps[k, axis] += 1
+            dec[k, axis] = new
+        px = origin[0]
+        py = origin[1]
+        for j in range(m):
+            px += scales[j] * (dec[j, 0] + n * wraps[j, 0] - dec0[j, 0])
+            py += scales[j] * (dec[j, 1] + n * wraps[j, 1] - dec0[j, 1])
+        out_x[t] = px
+        out_y[t] = py
+        out_h[t] = heading
+        out_scale[t] = k
+        for j in range(m):
+            out_wraps[t, j, 0] = wraps[j, 0]
+            out_wraps[t, j, 1] = wraps[j, 1]
+    return 0, -1
+
+
+class Tracker:
+    """Streaming and batch trajectory tracker built from a :class:`TrackerConfig`.
+
+    Parameters
+    ----------
+    config:
+        Architecture and parameters.
+    x0, y0, heading0:
+        Start pose (m, m, rad), known to the tracker as in the paper's experiments.
+
+    Raises
+    ------
+    NetworkCollapseError
+        If a network's initial bump dies out while settling, or during :meth:`step`/:meth:`run`
+        (the error carries the step index).
+    """
+
+    def __init__(self, config: TrackerConfig | None = None, *, x0: float = 0.0, y0: float = 0.0,
+                 heading0: float = 0.0) -> None:
+        self.config = config or TrackerConfig()
+        cfg = self.config
+        n, m = cfg.size, len(cfg.scales)
+        self._scales = np.asarray(cfg.scales, dtype=np.float64)
+        self._kern = excitation_kernel(cfg.sheet.excitation_radius)
+        self._ring_kc = excitation_kernel(cfg.ring.excitation_radius)
+        self._ring_kr = np.ones(1)
+        self._work = np.zeros((4, n, n))
+        self._ring_work = np.zeros((4, 1, cfg.ring_neurons))
+        if cfg.compensate_gain:
+            self.sheet_gain = measure_gain(cfg.sheet, ring=False, size=n, max_command=3.0 * cfg.max_sheet_shift)
+            self.ring_gain = measure_gain(cfg.ring, ring=True, size=cfg.ring_neurons,
+                                          max_command=min(3.0 * cfg.max_turn * cfg.ring_neurons / (2 * math.pi),
+                                                          cfg.ring_neurons / 2 - 1e-6))
+        else:
+            self.sheet_gain = GainTable(np.zeros(1), np.zeros(1), False)
+            self.ring_gain = GainTable(np.zeros(1), np.zeros(1), False)
+        self._sheet_base = settled_bump(cfg.sheet, (n, n), iterations=cfg.settle_iterations)
+        self._ring_base = settled_bump(cfg.ring, (1, cfg.ring_neurons), ring=True, iterations=cfg.settle_iterations)
+        self._m = m
+        self.reset(x0=x0, y0=y0, heading0=heading0)
+
+    # ----------------------------------------------------------------------------------------
+    def reset(self, *, x0: float = 0.0, y0: float = 0.0, heading0: float = 0.0) -> None:
+        """Put every bump back at its start cell and the estimate at the given start pose."""
+        cfg = self.config
+        for name, val in (("x0", x0), ("y0", y0), ("heading0", heading0)):
+            if not math.isfinite(val):
+                raise TrajectoryError(f"tracker: start pose {name} = {val} is not finite")
+        n_ring = cfg.ring_neurons
+        # the ring bump starts at the neuron nearest to heading0; the offset is kept exactly
+        shift = round(heading0 * n_ring / (2 * math.pi)) - n_ring // 2
+        self._ring = np.roll(self._ring_base, shift, axis=1)
+        self._ring_bb = bbox_of(self._ring)
+        self._sheets = np.stack([self._sheet_base] * self._m)
+        self._bbs = np.stack([bbox_of(self._sheet_base) for _ in range(self._m)])
+        self._dec = np.array([[_decode_axis_window(s, b, 1), _decode_axis_window(s, b, 0)]
+                              for s, b in zip(self._sheets, self._bbs, strict=True)])
+        self._dec0 = self._dec.copy()
+        self._wraps = np.zeros((self._m, 2), dtype=np.int64)
+        ring_pos = _decode_axis_window(self._ring, self._ring_bb, 1)
+        # origin = [x0, y0, heading0, last ring position, accumulated heading change]
+        self._origin = np.array([x0, y0, heading0, ring_pos, 0.0])
+        self._t = 0
+        self._pose = Pose(float(x0), float(y0), float(heading0), 0)
+
+    @property
+    def steps_done(self) -> int:
+        """Number of steps fed since the last reset."""
+        return self._t
+
+    @property
+    def pose(self) -> Pose:
+        """The current estimate."""
+        return self._pose
+
+    @property
+    def sheet_activity(self) -> FloatArray:
+        """Copy of the sheets' activity, shape ``(n_scales, N, N)`` (rows = y, columns = x)."""
+        return self._sheets.copy()
+
+    @property
+    def ring_activity(self) -> FloatArray:
+        """Copy of the head-direction ring's activity, shape ``(ring_neurons,)``."""
+        return self._ring[0].copy()
+
+    @property
+    def wraps(self) -> NDArray[np.int64]:
+        """Wraparound buffers, shape ``(n_scales, 2)`` (x = columns, y = rows)."""
+        return self._wraps.copy()
+
+    # ----------------------------------------------------------------------------------------
+    def _advance(self, v: FloatArray, w: FloatArray, out: dict[str, NDArray[Any]], offset: int) -> None:
+        cfg = self.config
+        sl = slice(offset, offset + v.size)
+        status, failed = _run_steps(
+            v, w, self._t,
+            self._ring, self._ring_bb, self._ring_kr, self._ring_kc,
+            cfg.ring.gamma, cfg.ring.phi, cfg.ring.iterations, self._ring_work,
+            self.ring_gain.displacement if self.ring_gain.valid else np.zeros(1),
+            self.ring_gain.command if self.ring_gain.valid else np.zeros(1),
+            self._sheets, self._bbs, self._kern, cfg.sheet.gamma, cfg.sheet.phi, cfg.sheet.iterations, self._work,
+            self.sheet_gain.displacement if self.sheet_gain.valid else np.zeros(1),
+            self.sheet_gain.command if self.sheet_gain.valid else np.zeros(1),
+            self._scales, self._dec, self._dec0, self._wraps, self._origin,
+            out["x"][sl], out["y"][sl], out["h"][sl], out["scale"][sl], out["wraps"][sl],
+        )
+        if status != 0:
+            net = "ring" if status == 1 else f"sheet[{status - 2}] (scale {cfg.scales[status - 2]} m)"
+            raise NetworkCollapseError(
+                f"the {net} activity collapsed (all zero or not finite) at step {failed}", step=int(failed), network=net
+            )
+        self._t += v.size
+
+    @staticmethod
+    def _buffers(t: int, m: int) -> dict[str, NDArray[Any]]:
+        return {
+            "x": np.empty(t), "y": np.empty(t), "h": np.empty(t),
+            "scale": np.empty(t, dtype=np.int8), "wraps": np.empty((t, m, 2), dtype=np.int32),
+        }
+
+    def step(self, v: float, w: float) -> Pose:
+        """Feed one odometry sample (``v`` m/step >= 0, ``w`` rad/step) and return the new estimate."""
+        va, wa = validate_velocities([v], [w], what=f"tracker step {self._t}")
+        out = self._buffers(1, self._m)
+        self._advance(va, wa, out, 0)
+        self._pose = Pose(float(out["x"][0]), float(out["y"][0]), float(out["h"][0]), int(out["scale"][0]))
+        return self._pose
+
+    def run(
+        self,
+        v: ArrayLike,
+        w: ArrayLike,
+        *,
+        snapshot_every: int = 0,
+        on_snapshot: Callable[[int, Tracker], None] | None = None,
+    ) -> TrackResult:
+        """Track a whole drive from the current state.
+
+        Parameters
+        ----------
+        v, w:
+            Per-step speed (m/step) and heading change (rad/step).
+        snapshot_every:
+            If > 0 and ``on_snapshot`` is given, call ``on_snapshot(t, tracker)`` after steps
+            ``t = 0, k, 2k, ...`` (the tracker's activity properties then hold the state after
+            step ``t``).
+
+        Returns
+        -------
+        TrackResult
+            Estimates with the pose before the first step at index 0.
+        """
+        va, wa = validate_velocities(v, w, what="tracker input")
+        t_total = va.size
+        out = self._buffers(t_total, self._m)
+        start = self._pose
+        if snapshot_every > 0 and on_snapshot is not None:
+            pos = 0
+            for end in range(1, t_total + 1, int(snapshot_every)):  # snapshots after steps 0, k, 2k, ...
+                self._advance(va[pos:end], wa[pos:end], out, pos)
+                on_snapshot(end - 1, self)
+                pos = end
+            if pos < t_total:
+                self._advance(va[pos:], wa[pos:], out, pos)
+        else:
+            self._advance(va, wa, out, 0)
+        self._pose = Pose(float(out["x"][-1]), float(out["y"][-1]), float(out["h"][-1]), int(out["scale"][-1]))
+        return TrackResult(
+            x=np.concatenate(([start.x], out["x"])),
+            y=np.concatenate(([start.y], out["y"])),
+            heading=np.concatenate(([start.heading], out["h"])),
+            scale_index=out["scale"],
+            wraps=out["wraps"],
+        )
