@@ -79,18 +79,24 @@ def _settled(params: NetworkParams, shape: tuple[int, int], ring: bool, iteratio
     k = excitation_kernel(params.excitation_radius)
     kr = np.ones(1) if ring else k
     work = np.zeros((4, *shape))
+    prev = x.copy()
     for _ in range(iterations):
         if not sheet_iterate_local(x, bb, 0.0, 0.0, params.gamma, params.phi, kr, k, work):
             raise NetworkCollapseError(
                 f"the initial bump collapsed while settling (params {params.to_dict()})", network="ring" if ring else "sheet"
             )
+        if np.abs(x - prev).max() < 1e-14:
+            break
+        prev[...] = x
     x.setflags(write=False)
     return x
 
 
 def settled_bump(params: NetworkParams, shape: tuple[int, int], *, ring: bool = False,
-                 iterations: int = 50) -> FloatArray:
-    """The initial bump (eq. 1-2) at the centre of ``shape`` after ``iterations`` updates at rest.
+                 iterations: int = 2000) -> FloatArray:
+    """The initial bump (eq. 1-2) at the centre of ``shape`` after updates at rest.
+
+    Updates stop when no cell changes by more than 1e-14, or after ``iterations``.
 
     Cached per parameter set; a fresh writable copy is returned.
 

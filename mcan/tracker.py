@@ -73,7 +73,8 @@ class TrackerConfig:
         (capped at half the ring). Odometry derived from poses has heading spikes of up to
         pi while the vehicle stands nearly still, so the default covers the whole range.
     settle_iterations:
-        Updates at rest applied to the initial bumps before the first step.
+        Most updates at rest applied to the initial bumps before the first step (they stop
+        earlier once the bump no longer changes).
     """
 
     scales: tuple[float, ...] = (0.25, 1.0, 4.0, 16.0)
@@ -84,7 +85,7 @@ class TrackerConfig:
     compensate_gain: bool = True
     max_speed: float = 20.0
     max_turn: float = math.pi
-    settle_iterations: int = 50
+    settle_iterations: int = 2000
 
     def __post_init__(self) -> None:
         scales = tuple(float(s) for s in self.scales)

@@ -1,0 +1,147 @@
+"""Tracker physics: rest, constant motion (gain per scale), edge crossings, ring, streaming."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mcan.drive import integrate, wrap_angle
+from mcan.errors import ConfigError, NetworkCollapseError, TrajectoryError
+from mcan.network import decode_axis
+from mcan.params import NetworkParams
+from mcan.tracker import Tracker, TrackerConfig
+
+
+@pytest.fixture(scope="module")
+def multi() -> Tracker:
+    return Tracker(TrackerConfig.multiscale())
+
+
+def test_bump_at_rest_stays_and_keeps_shape(multi: Tracker) -> None:
+    multi.reset()
+    before = multi.sheet_activity
+    ring_before = multi.ring_activity
+    res = multi.run(np.zeros(200), np.zeros(200))
+    after = multi.sheet_activity
+    np.testing.assert_allclose(after, before, atol=1e-9)
+    np.testing.assert_allclose(multi.ring_activity, ring_before, atol=1e-9)
+    assert np.abs(res.x).max() < 1e-9 and np.abs(res.y).max() < 1e-9 and np.abs(res.heading).max() < 1e-9
+
+
+@pytest.mark.parametrize("compensate", [False, True])
+def test_constant_velocity_gain_per_scale(compensate: bool, capsys: pytest.CaptureFixture[str]) -> None:
+    """Decoded displacement / commanded displacement, for speeds that select each scale."""
+    tr = Tracker(TrackerConfig.multiscale(compensate_gain=compensate))
+    gains = {}
+    for scale, v in zip(tr.config.scales, (0.2, 0.8, 3.0, 12.0), strict=True):
+        tr.reset()
+        n = 60
+        res = tr.run(np.full(n, v), np.zeros(n))
+        assert set(res.scale_index.tolist()) == {tr.config.scales.index(scale)}
+        gains[scale] = (res.x[-1] - res.x[10]) / (v * (n - 10))
+        assert abs(res.y[-1]) < 1e-6 * v * n
+    with capsys.disabled():
+        print(f"\n  measured bump gain per scale (compensate_gain={compensate}): "
+              + ", ".join(f"{s:g} m: {g:.4f}" for s, g in gains.items()))
+    for g in gains.values():
+        if compensate:
+            assert g == pytest.approx(1.0, abs=0.01)
+        else:
+            assert 0.3 < g < 1.0  # the raw network lags the command
+
+
+def test_edges_and_corner_give_continuous_position() -> None:
+    """Drive a bump across every edge and diagonally through a corner: no reset."""
+    tr = Tracker(TrackerConfig(scales=(1.0,), size=30))
+    for heading in (0.0, math.pi / 2, math.pi, -math.pi / 2, math.pi / 4, -3 * math.pi / 4):
+        tr.reset(heading0=heading)
+        v = np.full(120, 0.9)  # 108 m = 3.6 sheet widths
+        res = tr.run(v, np.zeros(v.size))
+        step = np.hypot(np.diff(res.x), np.diff(res.y))
+        assert step.max() < 1.5, f"jump of {step.max():.2f} m at heading {heading:.2f}"
+        assert np.abs(res.wraps).max() >= 3
+        gx, gy, _ = integrate(v, np.zeros(v.size), heading0=heading)
+        assert np.hypot(res.x[-1] - gx[-1], res.y[-1] - gy[-1]) < 0.02 * v.sum()
+
+
+def test_ring_tracks_cumulative_heading(multi: Tracker) -> None:
+    rng = np.random.default_rng(3)
+    w = rng.uniform(-0.3, 0.3, 1500)
+    multi.reset(heading0=1.0)
+    res = multi.run(np.zeros_like(w), w)
+    truth = 1.0 + np.concatenate(([0.0], np.cumsum(w)))
+    err = wrap_angle(res.heading - truth)
+    assert np.abs(err).max() < 0.05
+    # decoded ring neuron mod 2 pi agrees with the estimate
+    ring_angle = decode_axis(multi.ring_activity[None, :], 1) * 2 * math.pi / 360
+    assert abs(wrap_angle(ring_angle - truth[-1])) < 0.06
+
+
+def test_streaming_equals_batch() -> None:
+    tr = Tracker(TrackerConfig.multiscale())
+    rng = np.random.default_rng(4)
+    v, w = rng.uniform(0, 20, 150), rng.uniform(-0.1, 0.1, 150)
+    batch = tr.run(v, w)
+    tr.reset()
+    poses = [tr.step(a, b) for a, b in zip(v, w, strict=True)]
+    np.testing.assert_array_equal([p.x for p in poses], batch.x[1:])
+    np.testing.assert_array_equal([p.heading for p in poses], batch.heading[1:])
+    assert [p.scale_index for p in poses] == batch.scale_index.tolist()
+
+
+def test_snapshot_callback_steps() -> None:
+    tr = Tracker(TrackerConfig(scales=(1.0, 4.0), size=32))
+    seen: list[int] = []
+    res = tr.run(np.ones(25), np.zeros(25), snapshot_every=10,
+                 on_snapshot=lambda t, trk: seen.append(t) or None)
+    assert seen == [0, 10, 20]
+    full = Tracker(TrackerConfig(scales=(1.0, 4.0), size=32)).run(np.ones(25), np.zeros(25))
+    np.testing.assert_array_equal(res.x, full.x)
+
+
+def test_scale_selection_rule() -> None:
+    tr = Tracker(TrackerConfig.multiscale())
+    v = np.array([0.0, 0.25, 0.26, 1.0, 1.5, 4.0, 4.1, 16.0, 19.9])
+    res = tr.run(v, np.zeros(v.size))
+    assert res.scale_index.tolist() == [0, 0, 1, 1, 2, 2, 3, 3, 3]
+
+
+@pytest.mark.parametrize(
+    ("v", "w", "match"),
+    [
+        ([1.0, float("nan")], [0.0, 0.0], r"v\[1\].*not finite"),
+        ([1.0, 1.0], [0.0, float("inf")], r"w\[1\].*not finite"),
+        ([1.0, -0.5], [0.0, 0.0], r"v\[1\].*negative"),
+        ([1.0, 1.0, 1.0], [0.0, 0.0], "3 steps but w has 2"),
+        ([], [], "empty"),
+    ],
+)
+def test_bad_input_is_named(v: list[float], w: list[float], match: str) -> None:
+    tr = Tracker(TrackerConfig(scales=(1.0,), size=32))
+    with pytest.raises(TrajectoryError, match=match):
+        tr.run(v, w)
+
+
+def test_collapse_raises_with_step() -> None:
+    # strong inhibition and no excitation mass: the bump dies once it has to move
+    p = NetworkParams(activation_radius=2, excitation_radius=1, gamma=0.05, phi=0.2, iterations=1)
+    cfg = TrackerConfig(scales=(1.0,), size=32, sheet=p, compensate_gain=False, settle_iterations=0)
+    try:
+        tr = Tracker(cfg)
+    except NetworkCollapseError as exc:  # collapsing while settling is also named
+        assert "collapsed" in str(exc)
+        return
+    with pytest.raises(NetworkCollapseError, match=r"at step \d+") as info:
+        tr.run(np.full(50, 0.5), np.zeros(50))
+    assert info.value.step is not None and 0 <= info.value.step < 50
+
+
+def test_config_errors_are_named() -> None:
+    with pytest.raises(ConfigError, match="increasing"):
+        TrackerConfig(scales=(1.0, 0.5))
+    with pytest.raises(ConfigError, match="size"):
+        TrackerConfig(size=3)
+    with pytest.raises(ConfigError, match="positive"):
+        TrackerConfig(scales=(0.0, 1.0))
