@@ -114,20 +114,37 @@ class BicycleParams:
 
     def __post_init__(self) -> None:
         positive = (
-            "wheelbase", "max_steer", "max_steer_rate", "max_accel", "max_decel",
-            "max_lateral_accel", "max_speed", "substep", "lookahead_min",
-            "speed_time_constant", "path_resolution", "curvature_window",
+            "wheelbase",
+            "max_steer",
+            "max_steer_rate",
+            "max_accel",
+            "max_decel",
+            "max_lateral_accel",
+            "max_speed",
+            "substep",
+            "lookahead_min",
+            "speed_time_constant",
+            "path_resolution",
+            "curvature_window",
         )
         for key in positive:
             val = getattr(self, key)
             if not (isinstance(val, int | float) and math.isfinite(val) and val > 0):
-                raise ConfigError(f"BicycleParams.{key} must be a positive finite number, got {val!r}")
+                raise ConfigError(
+                    f"BicycleParams.{key} must be a positive finite number, got {val!r}"
+                )
         if self.max_steer >= math.pi / 2:
-            raise ConfigError(f"BicycleParams.max_steer must be below pi/2 rad, got {self.max_steer}")
+            raise ConfigError(
+                f"BicycleParams.max_steer must be below pi/2 rad, got {self.max_steer}"
+            )
         if not (math.isfinite(self.lookahead_time) and self.lookahead_time >= 0):
-            raise ConfigError(f"BicycleParams.lookahead_time must be >= 0, got {self.lookahead_time}")
+            raise ConfigError(
+                f"BicycleParams.lookahead_time must be >= 0, got {self.lookahead_time}"
+            )
         if not (0.0 <= self.speed_jitter < 1.0):
-            raise ConfigError(f"BicycleParams.speed_jitter must be in [0, 1), got {self.speed_jitter}")
+            raise ConfigError(
+                f"BicycleParams.speed_jitter must be in [0, 1), got {self.speed_jitter}"
+            )
 
     @property
     def min_turn_radius(self) -> float:
@@ -215,7 +232,9 @@ def resample_polyline(
     if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 2:
         raise TrajectoryError(f"route polyline must have shape (N >= 2, 2), got {p.shape}")
     if vals_in.shape != (p.shape[0],):
-        raise TrajectoryError(f"speed limits must have one entry per route point ({p.shape[0]}), got {vals_in.shape}")
+        raise TrajectoryError(
+            f"speed limits must have one entry per route point ({p.shape[0]}), got {vals_in.shape}"
+        )
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(vals_in))):
         raise TrajectoryError("route polyline or speed limits contain NaN or infinite values")
     seg = np.hypot(*np.diff(p, axis=0).T)
@@ -290,12 +309,31 @@ def speed_profile(
     v_curve = np.sqrt(params.max_lateral_accel / np.maximum(kappa, 1e-9))
     v = np.minimum(np.minimum(limits, v_curve), params.max_speed)
     v = np.maximum(v, 0.0)
-    return np.asarray(_limit_accel(v, spacing, params.max_accel, params.max_decel), dtype=np.float64)
+    return np.asarray(
+        _limit_accel(v, spacing, params.max_accel, params.max_decel), dtype=np.float64
+    )
 
 
 @numba.njit(cache=True)
-def _simulate(px, py, vprof, vlim, ds, wheelbase, max_steer, max_steer_rate,
-              a_acc, a_dec, vmax, h, n_sub, ld_min, ld_time, tau, max_out):  # pragma: no cover - numba
+def _simulate(
+    px,
+    py,
+    vprof,
+    vlim,
+    ds,
+    wheelbase,
+    max_steer,
+    max_steer_rate,
+    a_acc,
+    a_dec,
+    vmax,
+    h,
+    n_sub,
+    ld_min,
+    ld_time,
+    tau,
+    max_out,
+):  # pragma: no cover - numba
     n = px.size
     s_end = (n - 1) * ds
     out = np.zeros((max_out + 1, 7))
@@ -407,7 +445,7 @@ def _simulate(px, py, vprof, vlim, ds, wheelbase, max_steer, max_steer_rate,
                 cte_max = cte
             if v > v_max:
                 v_max = v
-            li = int(s / ds + 0.5)
+            li = int(s / ds)
             if li > n - 1:
                 li = n - 1
             ex = v - vlim[li]
@@ -422,7 +460,7 @@ def _simulate(px, py, vprof, vlim, ds, wheelbase, max_steer, max_steer_rate,
         out[k, 3] = v
         out[k, 4] = delta
         out[k, 5] = s
-        li = int(s / ds + 0.5)
+        li = int(s / ds)
         if li > n - 1:
             li = n - 1
         out[k, 6] = vlim[li]
@@ -486,9 +524,23 @@ def drive_route(
     # generous bound on the number of output steps: 1 m/s average plus a minute
     max_out = int(length / dt + 60.0 / dt) + 10
     out, ext, finished = _simulate(
-        pts[:, 0].copy(), pts[:, 1].copy(), prof, lim, ds, params.wheelbase, params.max_steer,
-        params.max_steer_rate, params.max_accel, params.max_decel, params.max_speed, h, n_sub,
-        params.lookahead_min, params.lookahead_time, params.speed_time_constant, max_out,
+        pts[:, 0].copy(),
+        pts[:, 1].copy(),
+        prof,
+        lim,
+        ds,
+        params.wheelbase,
+        params.max_steer,
+        params.max_steer_rate,
+        params.max_accel,
+        params.max_decel,
+        params.max_speed,
+        h,
+        n_sub,
+        params.lookahead_min,
+        params.lookahead_time,
+        params.speed_time_constant,
+        max_out,
     )
     if not finished:
         raise TrajectoryError(

@@ -1,0 +1,1 @@
+"""MCAN experiment pipeline: Hydra stages and the City Scale Navigation simulator."""
