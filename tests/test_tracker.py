@@ -145,3 +145,19 @@ def test_config_errors_are_named() -> None:
         TrackerConfig(size=3)
     with pytest.raises(ConfigError, match="positive"):
         TrackerConfig(scales=(0.0, 1.0))
+
+
+@pytest.mark.parametrize("config", [TrackerConfig.multiscale(size=40), TrackerConfig.single_scale(size=60)])
+def test_compiled_tracker_equals_numpy_reference(config: TrackerConfig) -> None:
+    from mcan.reference import run_reference
+
+    rng = np.random.default_rng(6)
+    v, w = rng.uniform(0, 20, 120), rng.uniform(-0.4, 0.4, 120)
+    tr = Tracker(config, x0=5.0, y0=-2.0, heading0=0.3)
+    ref = run_reference(tr, v, w)
+    fast = tr.run(v, w)
+    np.testing.assert_allclose(fast.x, ref.x, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(fast.y, ref.y, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(fast.heading, ref.heading, rtol=0, atol=1e-10)
+    np.testing.assert_array_equal(fast.scale_index, ref.scale_index)
+    np.testing.assert_array_equal(fast.wraps, ref.wraps)
