@@ -378,6 +378,20 @@ def _simulate(
                     best = d2
                     bj = jj
                     bt = t
+            if best > 64.0:  # lost the route (> 8 m): search 200 m ahead
+                jend = min(j + int(200.0 / ds), n - 1)
+                for jj in range(j, jend):
+                    sx = px[jj + 1] - px[jj]
+                    sy = py[jj + 1] - py[jj]
+                    t = ((x - px[jj]) * sx + (y - py[jj]) * sy) / (sx * sx + sy * sy)
+                    t = min(max(t, 0.0), 1.0)
+                    dx = px[jj] + t * sx - x
+                    dy = py[jj] + t * sy - y
+                    d2 = dx * dx + dy * dy
+                    if d2 < best:
+                        best = d2
+                        bj = jj
+                        bt = t
             j = bj
             s = (bj + bt) * ds
             cte = math.sqrt(best)

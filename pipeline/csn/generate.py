@@ -42,7 +42,7 @@ from mcan.vehicle import BicycleParams, chord_odometry, drive_route
 from pipeline.csn.errors import RouteError
 from pipeline.csn.network import StreetNetwork
 from pipeline.csn.noise import OdometryNoise, apply_noise
-from pipeline.csn.routes import plan_route
+from pipeline.csn.routes import plan_route, trim_route
 
 log = logging.getLogger(__name__)
 
@@ -99,12 +99,21 @@ def generate_drive(
     _check_inputs(1, length_m, dt)
     vehicle = vehicle or BicycleParams()
     route_rng = np.random.default_rng([int(seed), int(index), 0])
-    route = plan_route(net, length_m * (1.0 + ROUTE_MARGIN) + ROUTE_MARGIN_M, route_rng)
-    try:
-        trace = drive_route(route.xy, route.speed_limit, vehicle, dt, route_rng)
-        v, w, heading = chord_odometry(trace.positions)
-    except TrajectoryError as exc:
-        raise RouteError(f"{net.name} drive {index}: {exc}") from exc
+    full = plan_route(net, length_m * 1.1 + 200.0, route_rng, trim=False)
+    # drive the route cut a little beyond the target; cutting corners and stopping shorten the
+    # driven track slightly, so extend the cut if the drive falls short
+    cut = length_m * (1.0 + ROUTE_MARGIN) + ROUTE_MARGIN_M
+    for _ in range(4):
+        route = trim_route(full, cut)
+        try:
+            trace = drive_route(route.xy, route.speed_limit, vehicle, dt, route_rng)
+            v, w, heading = chord_odometry(trace.positions)
+        except TrajectoryError as exc:
+            raise RouteError(f"{net.name} drive {index}: {exc}") from exc
+        driven = float(v.sum())
+        if driven >= length_m or route.length >= full.length:
+            break
+        cut += 2.0 * (length_m - driven) + ROUTE_MARGIN_M
     extra: dict[str, NDArray[np.float64]] = {
         "yaw": trace.yaw,
         "speed_mps": trace.speed,
@@ -165,8 +174,9 @@ def generate_drives(
     n:
         Number of drives.
     length_m:
-        Target length of each drive (m). The route is planned ``0.5 % + 20 m`` longer and the
-        car drives it from rest to rest, so the driven length is at least the target.
+        Target length of each drive (m). The route is cut ``0.5 % + 20 m`` beyond it (further
+        if the car, which cuts corners, falls short) and driven from rest to rest, so the
+        driven length is at least the target.
     dt:
         Output step (s); ``v`` is then in m/step, 0-20 m/step at ``dt = 1``.
     seed:
