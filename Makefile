@@ -34,16 +34,16 @@ bench: $(STAMP)  ## benchmarks: tracker, simulator, GA, logging -> outputs/bench
 	  if [ -f $$b ]; then echo; echo "== $$b"; $(PY) $$b || exit 1; fi; done
 
 sweep: $(STAMP)  ## Optuna sweep over network parameters (minimises multiscale ATE/m)
-	$(PY) -m pipeline --multirun +experiment=optuna_sweep $(ARGS)
+	$(PY) -m pipeline --multirun experiment=optuna_sweep $(ARGS)
 
 sweep-grid: $(STAMP)  ## grid sweep with Hydra's basic sweeper
-	$(PY) -m pipeline --multirun +experiment=grid_sweep $(ARGS)
+	$(PY) -m pipeline --multirun experiment=grid_sweep $(ARGS)
 
 reproduce: $(STAMP)  ## the paper's Table I protocol on the paper's drives and KITTI
-	$(PY) -m pipeline +experiment=reproduce $(ARGS)
+	$(PY) -m pipeline experiment=reproduce $(ARGS)
 
 tune: $(STAMP)  ## genetic-algorithm tuning of the ring and the sheets
-	$(PY) -m pipeline +experiment=tune $(ARGS)
+	$(PY) -m pipeline experiment=tune $(ARGS)
 
 lint: $(STAMP)  ## ruff and mypy
 	$(VENV)/bin/ruff check mcan pipeline tests bench

@@ -83,7 +83,8 @@ def _settled(params: NetworkParams, shape: tuple[int, int], ring: bool, iteratio
     for _ in range(iterations):
         if not sheet_iterate_local(x, bb, 0.0, 0.0, params.gamma, params.phi, kr, k, work):
             raise NetworkCollapseError(
-                f"the initial bump collapsed while settling (params {params.to_dict()})", network="ring" if ring else "sheet"
+                f"the initial bump collapsed while settling (params {params.to_dict()})",
+                network="ring" if ring else "sheet",
             )
         if np.abs(x - prev).max() < 1e-14:
             break

@@ -147,7 +147,8 @@ class Drive:
             arr = np.asarray(getattr(self, key), dtype=np.float64)
             if arr.shape != (n,):
                 raise TrajectoryError(
-                    f"{self.name}: {key} must have T + 1 = {n} entries (start pose + one per step), got shape {arr.shape}"
+                    f"{self.name}: {key} must have T + 1 = {n} entries (start pose + one per step), "
+                    f"got shape {arr.shape}"
                 )
             bad = np.flatnonzero(~np.isfinite(arr))
             if bad.size:

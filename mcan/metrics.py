@@ -16,7 +16,7 @@ Positions are arrays of shape ``(T, 2)`` in metres, estimate and ground truth pa
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from enum import Enum
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -40,7 +40,7 @@ __all__ = [
 ]
 
 
-class Alignment(str, Enum):
+class Alignment(StrEnum):
     """How the estimate is aligned to the ground truth before the standard ATE."""
 
     NONE = "none"
@@ -184,5 +184,5 @@ def evaluate(gt: ArrayLike, est: ArrayLike, *, distance: float | None = None) ->
         max_error=float(err.max()),
         final_error=float(err[-1]),
         distance=dist,
-        n_poses=int(len(g)),
+        n_poses=len(g),
     )

@@ -52,9 +52,9 @@ __all__ = [
     "decode_axis",
     "excitation_kernel",
     "init_activity",
-    "shift_bilinear",
     "sheet_iterate_full",
     "sheet_iterate_local",
+    "shift_bilinear",
 ]
 
 

@@ -25,6 +25,7 @@ batch runner (:meth:`Tracker.run`); both execute the same compiled step function
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -93,7 +94,7 @@ class TrackerConfig:
             raise ConfigError("tracker: scales must hold at least one scale (m per neuron)")
         if any(not math.isfinite(s) or s <= 0 for s in scales):
             raise ConfigError(f"tracker: every scale must be a positive number of metres per neuron, got {scales}")
-        if any(b <= a for a, b in zip(scales, scales[1:], strict=False)):
+        if any(b <= a for a, b in itertools.pairwise(scales)):
             raise ConfigError(f"tracker: scales must be strictly increasing, got {scales}")
         object.__setattr__(self, "scales", scales)
         for name, lo, hi in (("size", 8, 4096), ("ring_neurons", 16, 36000), ("settle_iterations", 0, 10000)):
@@ -104,7 +105,9 @@ class TrackerConfig:
             if not isinstance(getattr(self, name), NetworkParams):
                 raise ConfigError(f"tracker: {name} must be NetworkParams, got {type(getattr(self, name)).__name__}")
         if 2 * self.sheet.excitation_radius + 1 > self.size:
-            raise ConfigError(f"tracker: excitation radius {self.sheet.excitation_radius} too large for size {self.size}")
+            raise ConfigError(
+                f"tracker: excitation radius {self.sheet.excitation_radius} too large for size {self.size}"
+            )
         for name in ("max_speed", "max_turn"):
             val = getattr(self, name)
             if not (isinstance(val, int | float) and math.isfinite(val) and val > 0):

@@ -42,7 +42,7 @@ def test_paper_protocol(paper_root: Path) -> None:
     expected = np.random.uniform(0, 20, n)  # noqa: NPY002
     np.testing.assert_array_equal(d.v, expected)
     np.testing.assert_array_equal(d.w, raw["angVel"][:n])
-    x, y, _ = integrate(d.v, d.w)
+    x, _, _ = integrate(d.v, d.w)
     np.testing.assert_allclose(d.x, x)
     assert d.meta["seed"] == 6 and d.name == "Tokyo/3"
 
@@ -90,7 +90,7 @@ def test_se2_alignment_recovers_transform() -> None:
     th = 0.7
     rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
     est = gt @ rot.T + np.array([12.0, -4.0])
-    r, t = umeyama_se2(est, gt)
+    r, _ = umeyama_se2(est, gt)
     np.testing.assert_allclose(r, rot.T, atol=1e-12)
     assert ate(gt, est, Alignment.SE2) == pytest.approx(0.0, abs=1e-9)
     assert ate(gt, est, Alignment.NONE) > 1.0

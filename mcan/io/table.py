@@ -66,7 +66,9 @@ def drive_from_frame(frame: pd.DataFrame, *, dt: float | None = None, name: str 
     if missing:
         raise DataFormatError(f"{source}: drive table lacks the column(s) {missing}; it has {list(frame.columns)}")
     if len(frame) < 2:
-        raise DataFormatError(f"{source}: a drive table needs a start row and at least one step, got {len(frame)} row(s)")
+        raise DataFormatError(
+            f"{source}: a drive table needs a start row and at least one step, got {len(frame)} row(s)"
+        )
     info = dict(frame.attrs.get("mcan", {}))
     if dt is None:
         dt = float(info.get("dt", frame["t"].iloc[1] - frame["t"].iloc[0]))

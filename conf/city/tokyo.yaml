@@ -1,0 +1,9 @@
+# Paper city preset: drivable network within 5 km of the paper's centre (10 km x 10 km),
+# downloaded with osmnx on first use and cached, offline afterwards.
+defaults:
+  - base_city
+  - _self_
+name: tokyo
+source: tokyo
+center: [35.652832, 139.839478]
+radius_m: 5000

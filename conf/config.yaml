@@ -1,0 +1,32 @@
+# MCAN pipeline: `python -m pipeline` (or `make run`) runs generate -> track -> score on the
+# embedded offline default (simulated drives through central Helsinki). Override anything on
+# the command line, e.g. `python -m pipeline data.n_drives=5 city=berlin stages=[generate]`.
+defaults:
+  - base_config
+  - data: city
+  - city: helsinki
+  - model: both
+  - network: default
+  - ga: paper
+  - logs: full
+  - _self_
+  - experiment: null
+
+seed: 0
+stages: [generate, track, score]
+input: null
+progress: true
+objective: multi
+experiment_name: default
+
+hydra:
+  run:
+    dir: outputs/runs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${experiment_name}
+  sweep:
+    dir: outputs/sweeps/${now:%Y-%m-%d_%H-%M-%S}_${experiment_name}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [seed, experiment]

@@ -1,0 +1,41 @@
+# @package _global_
+# Optuna (TPE) sweep over the sheet parameters, minimising the multiscale mean paper ATE/m on
+# a short simulated drive set, two jobs at a time with the joblib launcher.
+#   make sweep                (= python -m pipeline --multirun experiment=optuna_sweep)
+#   make sweep ARGS='hydra.sweeper.n_trials=40 data.n_drives=4'
+# A failed job is recorded (Optuna marks the trial failed) and the sweep goes on; the summary
+# table of every job is written to <sweep folder>/summary.csv afterwards.
+defaults:
+  - override /hydra/sweeper: optuna
+  - override /hydra/sweeper/sampler: tpe
+  - override /hydra/launcher: joblib
+  - override /logs: "off"
+  - override /model: multiscale
+
+experiment_name: optuna_sweep
+progress: false
+objective: multi
+data:
+  n_drives: 2
+  length_km: 4.0
+report:
+  figures: false
+hydra:
+  sweeper:
+    direction: minimize
+    study_name: mcan_sweep
+    storage: null
+    n_trials: 8
+    n_jobs: 2
+    max_failure_rate: 1.0
+    sampler:
+      seed: 123
+    params:
+      network.sheet.gamma: interval(0.05, 1.0)
+      network.sheet.phi: tag(log, interval(1.0e-4, 5.0e-3))
+      network.sheet.excitation_radius: range(1, 4)
+  launcher:
+    n_jobs: 2
+  callbacks:
+    summary:
+      _target_: pipeline.sweep.SweepSummary

@@ -1,0 +1,5 @@
+# Poses and velocities only (no activity snapshots).
+defaults:
+  - base_logs
+  - _self_
+level: light

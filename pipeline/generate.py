@@ -1,0 +1,109 @@
+"""Stage ``generate``: the drives of a run, as drive tables under ``data/<dataset>/``.
+
+Sources (``data.sources``):
+
+* ``city`` — the City Scale Navigation simulator on the ``city`` street network;
+* ``kitti`` — ``<data.kitti_root>/poses/XX.txt`` for ``data.kitti_sequences``;
+* ``paper`` — ``<data.paper_drives_root>/<City>/*.npz`` under the Table I protocol, the first
+  ``data.paper_paths[City]`` paths by index.
+
+A sequence or city whose files are absent is reported as skipped, not an error. The stage
+writes ``data/index.csv`` (one row per drive: dataset, drive, file, steps, distance_m,
+source) and ``data/skipped.csv``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from mcan.drive import Drive
+from mcan.io import load_kitti_drive, load_paper_drive, paper_city_files, write_drive
+from mcan.io.paper import path_index
+from mcan.vehicle import BicycleParams
+from pipeline.common import INDEX, StageError, log, safe_name, write_csv_atomic
+from pipeline.schema import Config
+
+__all__ = ["generate"]
+
+
+def _city_drives(cfg: Config, run_dir: Path) -> list[dict[str, Any]]:
+    from pipeline.csn import OdometryNoise, load_street_network, write_city_drives
+
+    c = cfg.city
+    net = load_street_network(
+        c.source, center=tuple(c.center) if c.center else None, radius_m=c.radius_m,
+        cache_dir=Path(c.cache_dir) if c.cache_dir else None, allow_download=c.allow_download,
+    )
+    noise = OdometryNoise(**vars(cfg.data.noise))
+    vehicle = BicycleParams(**vars(cfg.data.vehicle))
+    out = run_dir / "data" / c.name
+    rows = write_city_drives(
+        net, out, n=cfg.data.n_drives, length_m=cfg.data.length_km * 1000.0, dt=cfg.data.dt, seed=cfg.seed,
+        vehicle=vehicle, noise=None if noise.is_zero else noise, plot=cfg.data.plot_map,
+    )
+    files = sorted((out / "drives").glob("*.parquet"))
+    if len(files) != len(rows):
+        raise StageError(f"generate: expected {len(rows)} drive files in {out / 'drives'}, found {len(files)}")
+    return [{"dataset": c.name, "file": f, "source": "city"} for f in files]
+
+
+def _save(drive: Drive, dataset: str, run_dir: Path, source: str) -> dict[str, Any]:
+    path = write_drive(drive, run_dir / "data" / dataset / "drives" / f"{safe_name(drive.name)}.parquet")
+    return {"dataset": dataset, "file": path, "source": source}
+
+
+def generate(cfg: Config, run_dir: Path) -> dict[str, Any]:
+    """Produce the run's drives; returns ``{"drives": DataFrame, "skipped": DataFrame}``."""
+    entries: list[dict[str, Any]] = []
+    skipped: list[dict[str, str]] = []
+    for source in cfg.data.sources:
+        if source == "city":
+            entries += _city_drives(cfg, run_dir)
+        elif source == "kitti":
+            root = Path(cfg.data.kitti_root)
+            for seq in cfg.data.kitti_sequences:
+                f = root / "poses" / f"{seq:02d}.txt"
+                if not f.is_file():
+                    skipped.append({"dataset": "kitti", "item": f"{seq:02d}", "reason": f"{f} not found"})
+                    continue
+                entries.append(_save(load_kitti_drive(f), "kitti", run_dir, "kitti"))
+        elif source == "paper":
+            root = Path(cfg.data.paper_drives_root)
+            for city, n_paths in cfg.data.paper_paths.items():
+                files = [f for f in paper_city_files(root, city) if path_index(f) < n_paths]
+                if not files:
+                    skipped.append({"dataset": city, "item": "*", "reason": f"no .npz files in {root / city}"})
+                    continue
+                if len(files) < n_paths:
+                    log.warning("%s: %d of the paper's %d paths found in %s", city, len(files), n_paths, root / city)
+                k = cfg.data.paper_seed_multipliers.get(city)
+                for f in files:
+                    d = load_paper_drive(f, seed_multiplier=k, max_steps=cfg.data.paper_max_steps,
+                                         speed_range=(0.0, cfg.data.paper_speed_max))
+                    entries.append(_save(d, city, run_dir, "paper"))
+        else:
+            raise StageError(f"data.sources: unknown source {source!r}; use city, kitti or paper")
+    for s in skipped:
+        log.warning("skipped %s %s: %s", s["dataset"], s["item"], s["reason"])
+    if not entries:
+        raise StageError(
+            "generate: no drive was produced (every source was skipped: "
+            + "; ".join(s["reason"] for s in skipped) + ")"
+        )
+    from mcan.io import read_drive
+
+    rows = []
+    for e in entries:
+        d = read_drive(e["file"])
+        rows.append({"dataset": e["dataset"], "drive": d.name, "file": str(Path(e["file"]).relative_to(run_dir)),
+                     "steps": d.n_steps, "distance_m": d.distance, "source": e["source"]})
+    index = pd.DataFrame(rows)
+    write_csv_atomic(index, run_dir / INDEX)
+    skipped_df = pd.DataFrame(skipped, columns=["dataset", "item", "reason"])
+    write_csv_atomic(skipped_df, run_dir / "data" / "skipped.csv")
+    log.info("generate: %d drives (%s), %.1f km in all", len(index),
+             ", ".join(f"{k}: {v}" for k, v in index.groupby("dataset").size().items()), index.distance_m.sum() / 1000)
+    return {"drives": index, "skipped": skipped_df}

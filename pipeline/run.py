@@ -1,0 +1,112 @@
+"""The pipeline: stages in order, one run folder, and the Hydra entry point.
+
+``python -m pipeline [overrides]`` composes ``conf/config.yaml`` and runs ``stages`` (default
+``[generate, track, score]``; ``tune`` is the genetic algorithm) into the Hydra run folder.
+:func:`run` does the work and can be called from Python with a composed config; :func:`main`
+only wraps it and returns the objective (the mean paper ATE/m of ``objective``'s model) for
+sweepers.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from pipeline.common import StageError, load_network_yaml, write_json_atomic, write_text_atomic
+from pipeline.schema import Config, register, to_object
+
+log = logging.getLogger("pipeline")
+
+STAGES = ("generate", "tune", "track", "score")
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+
+__all__ = ["STAGES", "main", "run"]
+
+
+def _tune(cfg: Config, run_dir: Path) -> dict[str, Any]:
+    from pipeline.tune import TuneSettings, run_tune
+
+    ga = cfg.ga
+    multi = cfg.model.trackers.get("multi")
+    settings = TuneSettings(
+        population=ga.population, generations=ga.generations, parent_fraction=ga.parent_fraction,
+        children_per_parent=ga.children_per_parent, mutation_rate=ga.mutation_rate, keep_parents=ga.keep_parents,
+        seed=cfg.seed, steps=ga.steps, ring_w_max=ga.ring_w_max, sheet_v_range=tuple(ga.sheet_v_range),
+        sheet_w_max=ga.sheet_w_max,
+        scales=tuple(multi.scales) if multi else (0.25, 1.0, 4.0, 16.0), size=multi.size if multi else 100,
+        ring_neurons=cfg.model.ring_neurons, ring_sheet_size=ga.ring_sheet_size,
+        ring_genes=tuple(vars(g) for g in ga.ring_genes) or None,  # type: ignore[arg-type]
+        sheet_genes=tuple(vars(g) for g in ga.sheet_genes) or None,  # type: ignore[arg-type]
+        ring=vars(cfg.network.ring), sheet=vars(cfg.network.sheet),
+    ) if ga.ring_genes and ga.sheet_genes else None
+    if settings is None:
+        raise StageError("ga.ring_genes and ga.sheet_genes must both list genes (see conf/ga/paper.yaml)")
+    return run_tune(settings, run_dir / "tune", target=ga.target, n_jobs=None if ga.n_jobs < 0 else ga.n_jobs,
+                    resume=ga.resume)
+
+
+def run(cfg: DictConfig | Config, run_dir: str | Path) -> dict[str, Any]:
+    """Run the configured stages into ``run_dir``; returns each stage's results and ``objective``."""
+    c = to_object(cfg) if isinstance(cfg, DictConfig) else cfg
+    run_dir = Path(run_dir)
+    unknown = [s for s in c.stages if s not in STAGES]
+    if unknown:
+        raise StageError(f"stages: unknown stage(s) {unknown}; choose from {list(STAGES)}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.structured(c), resolve=True))
+    results: dict[str, Any] = {}
+    timings: dict[str, float] = {}
+    network = c.network
+    for stage in [s for s in STAGES if s in c.stages]:
+        t0 = time.perf_counter()
+        log.info("stage %s", stage)
+        if stage == "generate":
+            from pipeline.generate import generate
+
+            results[stage] = generate(c, run_dir)
+        elif stage == "tune":
+            results[stage] = _tune(c, run_dir)
+            network = load_network_yaml(run_dir / "tune" / "tuned_network.yaml")
+            network.source = "tuned in this run (tune/tuned_network.yaml)"
+        elif stage == "track":
+            from pipeline.track import track
+
+            results[stage] = track(c, run_dir, network=network)
+            if c.report.speed_ranges:
+                from pipeline.studies import speed_range_study
+
+                results["speed_range"] = speed_range_study(c, run_dir, network)
+        elif stage == "score":
+            from pipeline.score import score
+
+            results[stage] = score(c, run_dir)
+        timings[stage] = time.perf_counter() - t0
+    write_json_atomic({"stages": timings, "total_s": sum(timings.values())}, run_dir / "timings.json")
+    results["objective"] = results["score"]["objective"] if "score" in results else math.nan
+    results["run_dir"] = run_dir
+    return results
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+def main(cfg: DictConfig) -> float:
+    """Hydra entry point: run the stages, print the results table, return the objective."""
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    res = run(cfg, run_dir)
+    if "score" in res:
+        from pipeline.score import _table1_md, results_table
+
+        print("\n" + results_table(res["score"]["summary"]))
+        if res["score"]["table1"] is not None:
+            print(_table1_md(res["score"]["table1"]))
+    print(f"run folder: {run_dir}")
+    return float(res["objective"])
+
+
+register()

@@ -1,0 +1,230 @@
+"""Typed schemas of the Hydra configuration (structured configs).
+
+Each YAML group file lists its schema first in its own defaults (``- base_<group>``), so a
+misspelled key or a value of the wrong type fails when the config is composed, with Hydra's
+message, before any work starts. Stages convert the config once with :func:`to_object`;
+:mod:`mcan` never sees a ``DictConfig``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+__all__ = ["Config", "register", "to_object"]
+
+
+@dataclass
+class ParamsConf:
+    """One network's parameters (see :class:`mcan.params.NetworkParams`)."""
+
+    activation_radius: int = 4
+    excitation_radius: int = 2
+    gamma: float = 0.5
+    phi: float = 2e-3
+    iterations: int = 2
+
+
+@dataclass
+class NetworkConf:
+    """Parameters of the 2D sheets and of the head-direction ring."""
+
+    sheet: ParamsConf = field(default_factory=ParamsConf)
+    ring: ParamsConf = field(default_factory=lambda: ParamsConf(4, 3, 3.0, 5e-3, 2))
+    source: str = "default"  # where the parameters come from (file name or "tuned in this run")
+
+
+@dataclass
+class TrackerSpec:
+    """One tracker architecture."""
+
+    scales: list[float] = field(default_factory=lambda: [0.25, 1.0, 4.0, 16.0])
+    size: int = 100
+
+
+@dataclass
+class ModelConf:
+    """The trackers to run, keyed by name (``single``, ``multi``, or custom names)."""
+
+    trackers: dict[str, TrackerSpec] = field(default_factory=dict)
+    compensate_gain: bool = True
+    max_speed: float = 20.0  # m/step, range of the sheets' gain measurement
+    max_turn: float = math.pi  # rad/step, range of the ring's gain measurement
+    ring_neurons: int = 360
+
+
+@dataclass
+class CityConf:
+    """Street network of the city-scale simulation."""
+
+    name: str = "helsinki"
+    source: str = "helsinki"  # helsinki (embedded), a preset city, or a path to .osm/.osm.pbf/.graphml
+    center: list[float] | None = None  # [lat, lon] for a custom download
+    radius_m: float = 5000.0
+    allow_download: bool = True
+    cache_dir: str | None = None
+
+
+@dataclass
+class VehicleConf:
+    """Kinematic bicycle car (see :class:`mcan.vehicle.BicycleParams`)."""
+
+    wheelbase: float = 2.7  # m
+    max_steer: float = 0.61  # rad
+    max_accel: float = 2.0  # m/s^2
+    max_decel: float = 3.5  # m/s^2
+    max_lateral_accel: float = 2.5  # m/s^2
+    max_speed: float = 20.0  # m/s
+    substep: float = 0.05  # s, physics integration step
+
+
+@dataclass
+class NoiseConf:
+    """Odometry noise on the recorded v and w (all zero: clean odometry)."""
+
+    scale_v: float = 0.0
+    bias_v: float = 0.0
+    sigma_v: float = 0.0
+    scale_w: float = 0.0
+    bias_w: float = 0.0
+    sigma_w: float = 0.0
+
+
+@dataclass
+class DataConf:
+    """What is tracked: simulated city drives, KITTI sequences and/or the paper's drives."""
+
+    sources: list[str] = field(default_factory=lambda: ["city"])  # any of city, kitti, paper
+    # city-scale simulation
+    n_drives: int = 3
+    length_km: float = 10.0
+    dt: float = 1.0
+    vehicle: VehicleConf = field(default_factory=VehicleConf)
+    noise: NoiseConf = field(default_factory=NoiseConf)
+    plot_map: bool = True
+    # KITTI odometry (poses/XX.txt below kitti_root)
+    kitti_root: str = "${project_root:}/../shared/data/kitti"
+    kitti_sequences: list[int] = field(default_factory=lambda: list(range(11)))
+    # the paper's drives (<paper_drives_root>/<City>/*.npz), Table I protocol
+    paper_drives_root: str = "${project_root:}/../shared/data/csn-paper"
+    paper_paths: dict[str, int] = field(
+        default_factory=lambda: {"Berlin": 18, "Tokyo": 4, "Brisbane": 7, "NewYork": 7}
+    )
+    paper_seed_multipliers: dict[str, int] = field(
+        default_factory=lambda: {"Berlin": 1, "Tokyo": 2, "Brisbane": 3, "NewYork": 4}
+    )
+    paper_max_steps: int = 1000
+    paper_speed_max: float = 20.0
+    max_steps: int | None = None  # cut every drive to this many steps (tests, quick looks)
+
+
+@dataclass
+class GeneConf:
+    """One gene of the GA genome."""
+
+    name: str = MISSING
+    kind: str = "float"  # int or float
+    low: float = 0.0
+    high: float = 1.0
+    sigma: float = 0.1
+
+
+@dataclass
+class GAConf:
+    """Genetic algorithm (paper Algorithm 1); see :class:`pipeline.tune.TuneSettings`."""
+
+    population: int = 24
+    generations: int = 20
+    parent_fraction: float = 0.25
+    children_per_parent: int = 3
+    mutation_rate: float = 0.5
+    keep_parents: bool = True
+    steps: int = 300  # steps of every fitness drive
+    ring_w_max: float = 0.2  # rad/step, ring fitness: w ~ U(-ring_w_max, ring_w_max)
+    sheet_v_range: list[float] = field(default_factory=lambda: [0.0, 20.0])  # m/step
+    sheet_w_max: float = 0.1  # rad/step
+    ring_sheet_size: int = 16
+    ring_genes: list[GeneConf] = field(default_factory=list)
+    sheet_genes: list[GeneConf] = field(default_factory=list)
+    n_jobs: int = -1  # -1: every core
+    target: str = "both"  # ring, sheet or both
+    resume: bool = True
+
+
+@dataclass
+class LogsConf:
+    """MCAP and Rerun run logs."""
+
+    level: str = "full"  # full, light (poses and velocities only) or off
+    snapshot_every: int = 10
+    mcap: bool = True
+    rerun: bool = True
+    compression: str = "zstd"
+    max_drives: int | None = None  # log only the first N drives of each data set (None: all)
+
+
+@dataclass
+class ReportConf:
+    """What the score stage draws."""
+
+    figures: bool = True
+    segment_length_m: float = 500.0
+    speed_ranges: list[float] = field(default_factory=list)  # Fig. 3 (upper bounds, m/step); [] = skip
+
+
+@dataclass
+class Config:
+    """The root config."""
+
+    data: DataConf = field(default_factory=DataConf)
+    city: CityConf = field(default_factory=CityConf)
+    model: ModelConf = field(default_factory=ModelConf)
+    network: NetworkConf = field(default_factory=NetworkConf)
+    ga: GAConf = field(default_factory=GAConf)
+    logs: LogsConf = field(default_factory=LogsConf)
+    report: ReportConf = field(default_factory=ReportConf)
+    stages: list[str] = field(default_factory=lambda: ["generate", "track", "score"])
+    input: str | None = None  # run folder of an earlier run to read drives/params/estimates from
+    seed: int = 0
+    progress: bool = True
+    objective: str = "multi"  # model whose mean ATE/m the entry point returns (for sweeps)
+    experiment_name: str = "default"
+
+
+_GROUPS: dict[str, Any] = {
+    "data": DataConf,
+    "city": CityConf,
+    "model": ModelConf,
+    "network": NetworkConf,
+    "ga": GAConf,
+    "logs": LogsConf,
+}
+
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+
+def register() -> None:
+    """Register the schemas in Hydra's ConfigStore and the ``project_root`` resolver."""
+    if not OmegaConf.has_resolver("project_root"):
+        OmegaConf.register_new_resolver("project_root", lambda: str(PROJECT_ROOT))
+    cs = ConfigStore.instance()
+    cs.store(name="base_config", node=Config)
+    for group, node in _GROUPS.items():
+        cs.store(group=group, name=f"base_{group}", node=node)
+
+
+def to_object(cfg: DictConfig) -> Config:
+    """Convert a composed config to the typed :class:`Config` (validating it once more)."""
+    plain = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=False)
+    assert isinstance(plain, dict)
+    plain.pop("hydra", None)
+    merged = OmegaConf.merge(OmegaConf.structured(Config), plain)
+    obj = OmegaConf.to_object(merged)
+    assert isinstance(obj, Config)
+    return obj
