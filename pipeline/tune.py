@@ -136,7 +136,7 @@ class TuneSettings:
     keep_parents: bool = True
     seed: int = 0
     steps: int = 300
-    ring_w_max: float = 0.2
+    ring_w_max: float = math.pi
     sheet_v_range: tuple[float, float] = (0.0, 20.0)
     sheet_w_max: float = 0.1
     scales: tuple[float, ...] = (0.25, 1.0, 4.0, 16.0)

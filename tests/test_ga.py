@@ -1,0 +1,218 @@
+"""Tests of the genetic-algorithm tuner (Algorithm 1), its fitness functions and the tune stage."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+
+import numpy as np
+import pytest
+
+from mcan.errors import ConfigError
+from mcan.fitness import COLLAPSED, draw_velocities, ring_fitness, sheet_fitness
+from mcan.ga import (
+    PAPER_GENES,
+    GASettings,
+    GAState,
+    GeneSpec,
+    init_population,
+    mutate,
+    next_generation,
+    run_ga,
+    select_parents,
+)
+from mcan.params import NetworkParams
+from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET, TrackerConfig
+from pipeline.tune import TuneSettings, load_network_yaml, run_tune
+
+GENES = (*PAPER_GENES, GeneSpec("iterations", "int", 1, 4, 1.0))
+
+# tiny tuning problem: one small sheet, few steps, population 8, 3 generations
+TINY = {
+    "population": 8,
+    "generations": 3,
+    "steps": 40,
+    "scales": (1.0,),
+    "size": 32,
+    "ring_neurons": 120,
+    "sheet_v_range": (0.0, 1.0),
+}
+
+
+def test_mutation_changes_every_gene_type_and_respects_ranges() -> None:
+    rng = np.random.default_rng(0)
+    pop = init_population(GENES, 200, rng)
+    for j, g in enumerate(GENES):
+        assert np.all((pop[:, j] >= g.low) & (pop[:, j] <= g.high))
+    for genome in pop:
+        child = mutate(genome, GENES, rng, rate=1.0)
+        # with rate 1 every gene changes, integer genes included, and stays inside its range
+        assert np.all(child != genome)
+        for j, g in enumerate(GENES):
+            assert g.contains(child[j]), (g, child[j])
+    # integer genes at the edge of the range still move (inwards)
+    edge = np.array([1.0, 10.0, 0.0, 1e-5, 1.0])
+    for _ in range(50):
+        child = mutate(edge, GENES, rng, rate=1.0)
+        assert child[0] > 1 and child[1] < 10 and child[4] > 1
+        assert all(g.contains(v) for g, v in zip(GENES, child, strict=True))
+    # rate 0 leaves the genome alone
+    assert np.array_equal(mutate(edge, GENES, rng, rate=0.0), edge)
+
+
+def test_gene_and_settings_validation() -> None:
+    with pytest.raises(ConfigError):
+        GeneSpec("a", "int", 1.5, 3, 1.0)
+    with pytest.raises(ConfigError):
+        GeneSpec("a", "float", 2, 1, 1.0)
+    with pytest.raises(ConfigError):
+        GeneSpec("a", "complex", 0, 1, 1.0)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError):
+        GASettings(population=10)  # 3 parents x (3 + 1) != 10
+    s = GASettings()
+    assert s.n_parents == 6 and s.population == 6 * (3 + 1)
+
+
+def test_selection_keeps_the_best() -> None:
+    rng = np.random.default_rng(1)
+    settings = GASettings(population=8, generations=2, mutation_rate=1.0)
+    pop = init_population(PAPER_GENES, 8, rng)
+    fit = np.array([-5.0, -1.0, np.nan, -3.0, -math.inf, -0.5, -7.0, -2.0])
+    assert list(select_parents(fit, 2)) == [5, 1]
+    assert list(select_parents(fit, 8))[-2:] == [2, 4]  # collapsed genomes rank last
+    nxt = next_generation(pop, fit, PAPER_GENES, settings, rng)
+    assert nxt.shape == pop.shape
+    # elitism: the parents, best first, open the next population
+    assert np.array_equal(nxt[0], pop[5]) and np.array_equal(nxt[1], pop[1])
+
+
+def test_run_ga_on_a_toy_problem_is_monotone_and_seeded() -> None:
+    target = np.array([7, 3, 0.25, 0.002])
+
+    def fit(genomes: list[dict[str, float]], generation: int) -> list[float]:
+        scale = np.array([10, 10, 1, 5e-3])
+        return [-float(np.abs((np.array(list(g.values())) - target) / scale).sum()) for g in genomes]
+
+    settings = GASettings(generations=15, seed=3)
+    a = run_ga(fit, PAPER_GENES, settings)
+    b = run_ga(fit, PAPER_GENES, settings)
+    best = [h["best"] for h in a.history]
+    assert all(y >= x for x, y in itertools.pairwise(best))
+    assert best[-1] > best[0]
+    assert a.history == b.history
+    # state round trip through JSON
+    st = GAState.from_dict(json.loads(json.dumps(a.to_dict())))
+    assert np.array_equal(st.population, a.population) and st.rng_state == a.rng_state
+
+
+def test_fitness_functions() -> None:
+    rng = np.random.default_rng(0)
+    v, w = draw_velocities(rng, 60, v_range=(0.0, 1.0), w_max=0.1)
+    assert v.shape == w.shape == (60,) and v.min() >= 0 and v.max() <= 1 and np.abs(w).max() <= 0.1
+    v0, _ = draw_velocities(rng, 10, v_range=(0.0, 0.0))
+    assert not v0.any()
+    ring_cfg = TrackerConfig(scales=(1.0,), size=16, ring_neurons=120)
+    f = ring_fitness(DEFAULT_RING, w, config=ring_cfg)
+    assert math.isfinite(f) and f <= 0
+    cfg = TrackerConfig(scales=(1.0,), size=32, ring_neurons=120, max_speed=1.0)
+    f = sheet_fitness(DEFAULT_SHEET, DEFAULT_RING, v, w, config=cfg)
+    assert math.isfinite(f) and f <= 0
+    # an excitation kernel wider than the sheet is an invalid combination -> worst score
+    too_wide = NetworkParams(activation_radius=4, excitation_radius=20, gamma=0.5, phi=1e-3)
+    assert sheet_fitness(too_wide, DEFAULT_RING, v, w, config=cfg) == COLLAPSED
+    # heavy inhibition kills the bump while settling -> collapsed
+    dead = NetworkParams(activation_radius=7, excitation_radius=9, gamma=0.9, phi=0.004)
+    assert sheet_fitness(dead, DEFAULT_RING, v, w, config=cfg) == COLLAPSED
+
+
+def _strip(hist: list[dict]) -> list[dict]:
+    return [{k: v for k, v in h.items() if k != "wall_s"} for h in hist]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    out = tmp_path_factory.mktemp("tune_full")
+    return {"out": out, "res": run_tune(TINY, out, target="both", n_jobs=1, command="test")}
+
+
+def test_tiny_tuning_run_keeps_or_improves_and_writes_outputs(tiny_run: dict) -> None:
+    res, out = tiny_run["res"], tiny_run["out"]
+    assert res["completed"]
+    for t in ("ring", "sheet"):
+        hist = res["history"][t]
+        assert len(hist) == 3
+        assert all(h["n_evaluated"] == 8 for h in hist)
+    for name in ("tuned_network.yaml", "ga_history.csv", "ga_fitness.png", "ga_settings.json", "ga_checkpoint.json"):
+        assert (out / name).is_file(), name
+    sheet, ring = load_network_yaml(out / "tuned_network.yaml")
+    assert sheet.to_dict() == res["sheet"] and ring.to_dict() == res["ring"]
+    text = (out / "tuned_network.yaml").read_text()
+    assert text.startswith("# ") and "Command: test" in text
+    assert [ln.split(":")[0] for ln in text.splitlines() if not ln.startswith("#")] == ["sheet", "ring"]
+    info = json.loads((out / "ga_settings.json").read_text())
+    assert info["settings"]["seed"] == 0 and info["target"] == "both"
+    rows = (out / "ga_history.csv").read_text().splitlines()
+    assert rows[0].startswith("target,generation,best,mean,std,n_collapsed") and len(rows) == 1 + 6
+
+
+def test_elitism_on_fixed_draws_never_gets_worse_and_is_seeded(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    # the same drive for every generation: the kept parents score the same, so best is monotone
+    rng = np.random.default_rng(5)
+    v, w = draw_velocities(rng, 40, v_range=(0.0, 1.0), w_max=0.1)
+    cfg = TrackerConfig(scales=(1.0,), size=32, ring_neurons=120, max_speed=1.0)
+    from mcan.fitness import params_from_genome
+
+    def fit(genomes: list[dict], generation: int) -> list[float]:
+        return [sheet_fitness(params_from_genome(g, DEFAULT_SHEET), DEFAULT_RING, v, w, config=cfg) for g in genomes]
+
+    settings = GASettings(population=8, generations=3, seed=11)
+    a = run_ga(fit, PAPER_GENES, settings)
+    best = [h["best"] for h in a.history]
+    assert all(y >= x for x, y in itertools.pairwise(best))
+    b = run_ga(fit, PAPER_GENES, settings)
+    assert a.history == b.history
+
+
+def test_same_seed_same_result(tiny_run: dict, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    res = run_tune(TINY, tmp_path, target="both", n_jobs=2, command="test")
+    ref = tiny_run["res"]
+    assert res["sheet"] == ref["sheet"] and res["ring"] == ref["ring"]
+    for t in ("ring", "sheet"):
+        assert _strip(res["history"][t]) == _strip(ref["history"][t])
+
+
+def test_resume_after_interruption_matches_uninterrupted(tiny_run: dict, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    part = run_tune(TINY, tmp_path, target="both", n_jobs=1, stop_after=1, command="test")
+    assert not part["completed"]
+    ck = json.loads((tmp_path / "ga_checkpoint.json").read_text())
+    assert ck["states"]["ring"]["generation"] == 1
+    res = run_tune(TINY, tmp_path, target="both", n_jobs=1, resume=True, command="test")
+    assert res["completed"] and res["resumed_from"] == {"ring": 1, "sheet": 0}
+    ref = tiny_run["res"]
+    assert res["sheet"] == ref["sheet"] and res["ring"] == ref["ring"]
+    for t in ("ring", "sheet"):
+        assert _strip(res["history"][t]) == _strip(ref["history"][t])
+    # a checkpoint made with other settings is not resumed
+    other = run_tune({**TINY, "seed": 1}, tmp_path, target="both", n_jobs=1, command="test")
+    assert other["resumed_from"] == {"ring": 0, "sheet": 0}
+
+
+def test_collapsing_genomes_are_counted(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    # phi up to the paper's 5e-3 with wide kernels collapses many random genomes
+    genes = [
+        {"name": "activation_radius", "kind": "int", "low": 6, "high": 10, "sigma": 1.0},
+        {"name": "excitation_radius", "kind": "int", "low": 8, "high": 10, "sigma": 1.0},
+        {"name": "phi", "kind": "float", "low": 3e-3, "high": 5e-3, "sigma": 5e-4},
+    ]
+    s = TuneSettings(**{**TINY, "generations": 1, "sheet_genes": genes})
+    res = run_tune(s, tmp_path, target="sheet", n_jobs=1, command="test")
+    h = res["history"]["sheet"][0]
+    assert h["n_collapsed"] > 0 and h["n_evaluated"] == 8
+    rows = (tmp_path / "ga_history.csv").read_text().splitlines()
+    assert rows[1].split(",")[5] == str(h["n_collapsed"])
+
+
+def test_bad_target_is_an_error(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ConfigError):
+        run_tune(TINY, tmp_path, target="wings", n_jobs=1)  # type: ignore[arg-type]
