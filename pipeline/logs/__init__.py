@@ -56,6 +56,9 @@ COMPRESSIONS = ("zstd", "lz4", "none")
 
 #: File names inside ``out_dir``.
 MCAP_NAME = "run.mcap"
+#: Per-step records are handed to the sinks in blocks of at least this many steps (and, when a
+#: run ends early, everything known is handed over before the files are closed).
+BLOCK_STEPS = 512
 RRD_NAME = "run.rrd"
 
 
@@ -91,9 +94,7 @@ class LogSettings:
         if self.level not in LEVELS:
             raise ValueError(f"logs: level must be one of {LEVELS}, got {self.level!r}")
         if self.compression not in COMPRESSIONS:
-            raise ValueError(
-                f"logs: compression must be one of {COMPRESSIONS}, got {self.compression!r}"
-            )
+            raise ValueError(f"logs: compression must be one of {COMPRESSIONS}, got {self.compression!r}")
         k = self.snapshot_every
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ValueError(f"logs: snapshot_every must be a positive integer, got {k!r}")
@@ -293,9 +294,7 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def _build_meta(
-    tracker: Tracker, drive: Drive, settings: LogSettings, run_meta: Mapping[str, Any]
-) -> RunMeta:
+def _build_meta(tracker: Tracker, drive: Drive, settings: LogSettings, run_meta: Mapping[str, Any]) -> RunMeta:
     extra = {str(k): _jsonable(v) for k, v in run_meta.items() if k not in ("config", "seed")}
     config = run_meta.get("config")
     cfg = _jsonable(config) if config is not None else {"tracker": _jsonable(tracker.config)}
@@ -430,15 +429,25 @@ def track_with_logs(
     n_scales = len(tracker.config.scales)
     start = tracker.pose
     xs, ys, hs = [np.array([start.x])], [np.array([start.y])], [np.array([start.heading])]
-    scs: list[NDArray[Any]] = []
+    scs: list[NDArray[Any]] = [np.zeros(0, np.int8)]
     wrs: list[NDArray[Any]] = []
+    sent = [0, 0]  # pieces of xs already handed to the sinks, poses already handed
+
+    def deliver() -> None:
+        """Hand the not yet delivered poses to every sink, as one block."""
+        p, lo = sent
+        if p == len(xs):
+            return
+        x, y, h = (np.concatenate(a[p:]) for a in (xs, ys, hs))
+        block = _block(drive, x, y, h, np.concatenate(scs[p:]), lo, lo + x.size)
+        sent[:] = [len(xs), lo + x.size]
+        for sink in active:
+            sink.on_steps(block)
+
     try:
         for sink in sinks if sinks is not None else _make_sinks(out, settings):
             sink.on_start(meta, drive)
             active.append(sink)
-        first = _block(drive, xs[0], ys[0], hs[0], np.zeros(0, np.int8), 0, 1)
-        for sink in active:
-            sink.on_steps(first)
         if settings.snapshots:
             for sink in active:
                 sink.on_snapshot(0, tracker)
@@ -452,12 +461,12 @@ def track_with_logs(
             hs.append(r.heading[1:])
             scs.append(r.scale_index)
             wrs.append(r.wraps)
-            block = _block(drive, r.x[1:], r.y[1:], r.heading[1:], r.scale_index, lo + 1, hi + 1)
-            for sink in active:
-                sink.on_steps(block)
+            if hi + 1 - sent[1] >= BLOCK_STEPS:
+                deliver()
             if settings.snapshots:
                 for sink in active:
                     sink.on_snapshot(hi, tracker)
+        deliver()
         result = _partial_result(xs, ys, hs, scs, wrs, n_scales)
         return result
     except BaseException as exc:
@@ -466,6 +475,11 @@ def track_with_logs(
         raise
     finally:
         close_errors: list[BaseException] = []
+        if error is not None:  # hand over what is known before closing
+            try:
+                deliver()
+            except BaseException as exc:
+                close_errors.append(exc)
         for sink in active:
             try:
                 sink.on_finish(result, error)
@@ -475,8 +489,7 @@ def track_with_logs(
             raise close_errors[0]
         if close_errors:  # the run's own error propagates; say what else went wrong
             print(
-                f"logs: {len(close_errors)} sink(s) failed while closing after {error!r}: "
-                f"{close_errors[0]!r}",
+                f"logs: {len(close_errors)} sink(s) failed while closing after {error!r}: {close_errors[0]!r}",
                 file=sys.stderr,
             )
 
