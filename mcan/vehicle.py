@@ -267,20 +267,21 @@ def _curvature(points: FloatArray, spacing: float, window: float) -> FloatArray:
     return np.asarray(np.abs(theta[hi] - theta[lo]) / span, dtype=np.float64)
 
 
-@numba.njit(cache=True)
 def _limit_accel(v: FloatArray, ds: float, a_acc: float, a_dec: float) -> FloatArray:
-    out = v.copy()
+    """Backward (braking) and forward (acceleration) passes over a speed profile."""
+    out = v.astype(np.float64).tolist()
     out[0] = 0.0
     out[-1] = 0.0
-    for i in range(out.size - 2, -1, -1):  # brake ahead of slow zones
-        cap = math.sqrt(out[i + 1] * out[i + 1] + 2.0 * a_dec * ds)
+    two_dec, two_acc = 2.0 * a_dec * ds, 2.0 * a_acc * ds
+    for i in range(len(out) - 2, -1, -1):  # brake ahead of slow zones
+        cap = math.sqrt(out[i + 1] * out[i + 1] + two_dec)
         if out[i] > cap:
             out[i] = cap
-    for i in range(1, out.size):  # accelerate within limits
-        cap = math.sqrt(out[i - 1] * out[i - 1] + 2.0 * a_acc * ds)
+    for i in range(1, len(out)):  # accelerate within limits
+        cap = math.sqrt(out[i - 1] * out[i - 1] + two_acc)
         if out[i] > cap:
             out[i] = cap
-    return out
+    return np.asarray(out, dtype=np.float64)
 
 
 def speed_profile(

@@ -16,8 +16,9 @@ A preset city (``"berlin"``, ``"brisbane"``, ``"tokyo"``, ``"newyork"``) or any 
     Downloaded from Overpass with ``osmnx.graph_from_point(center, dist=radius_m,
     network_type="drive")`` (a square of 2 x ``radius_m``; the paper's 10 x 10 km at the default
     5 km) and cached as GraphML; later runs load the cache and need no network. Before
-    downloading, the Overpass host is probed with a short timeout so that an offline machine
-    fails within seconds with :class:`~pipeline.csn.errors.OfflineError`.
+    downloading, the Overpass status page is requested with a short timeout
+    (:func:`overpass_reachable`) so that an offline machine fails within seconds with
+    :class:`~pipeline.csn.errors.OfflineError` instead of hanging in osmnx for a minute.
 A path to ``.osm`` / ``.osm.pbf`` / ``.graphml``
     OSM files go through the same drivable-road filter and clipping repair as the embedded
     extract. GraphML files (for instance saved by :func:`save_graphml` or by osmnx from a
@@ -44,7 +45,6 @@ import importlib.util
 import logging
 import math
 import os
-import socket
 import tempfile
 import threading
 import urllib.parse
@@ -212,7 +212,7 @@ def embedded_map_path() -> Path:
 def _writable_dir(cache_dir: Path | None) -> Path:
     """The cache dir if it can be created and written, else a per-user temp dir."""
     for cand in (
-        cache_dir or default_cache_dir(),
+        Path(cache_dir) if cache_dir else default_cache_dir(),
         Path(tempfile.gettempdir()) / f"mcan-cache-{os.getuid()}",
     ):
         try:
@@ -440,26 +440,32 @@ def _overpass_host() -> tuple[str, int]:
 
 
 def overpass_reachable(timeout: float = 3.0) -> bool:
-    """Whether the Overpass server of ``osmnx.settings.overpass_url`` accepts a TCP connection.
+    """Whether the Overpass server of ``osmnx.settings.overpass_url`` answers, within ``timeout`` s.
 
-    Name resolution and the connection both happen in a helper thread, so the probe returns
-    within ``timeout`` seconds even when DNS hangs.
+    Sends ``GET <overpass_url>/status`` and requires an HTTP 200 answer: a bare TCP connection
+    is not enough (proxies and captive portals accept connections and then stall). Runs in a
+    helper thread, so the probe returns within about ``timeout`` seconds even when name
+    resolution hangs.
     """
-    host, port = _overpass_host()
+    import osmnx as ox
+    import requests
+
+    host, _ = _overpass_host()
     if not host:
         return False
+    url = str(ox.settings.overpass_url).rstrip("/") + "/status"
     result: list[bool] = []
 
     def probe() -> None:
         try:
-            with socket.create_connection((host, port), timeout=timeout):
-                result.append(True)
-        except OSError:
+            with requests.get(url, timeout=(timeout, timeout), stream=True) as resp:
+                result.append(resp.status_code == 200)
+        except (requests.RequestException, OSError):
             result.append(False)
 
     thread = threading.Thread(target=probe, daemon=True)
     thread.start()
-    thread.join(timeout)
+    thread.join(timeout + 0.5)
     return bool(result and result[0])
 
 
