@@ -317,24 +317,30 @@ def speed_profile(
 
 @numba.njit(cache=True)
 def _simulate(
-    px,
-    py,
-    vprof,
-    vlim,
-    ds,
-    wheelbase,
-    max_steer,
-    max_steer_rate,
-    a_acc,
-    a_dec,
-    vmax,
-    h,
-    n_sub,
-    ld_min,
-    ld_time,
-    tau,
-    max_out,
-):  # pragma: no cover - numba
+    px: FloatArray,
+    py: FloatArray,
+    vprof: FloatArray,
+    vlim: FloatArray,
+    ds: float,
+    wheelbase: float,
+    max_steer: float,
+    max_steer_rate: float,
+    a_acc: float,
+    a_dec: float,
+    vmax: float,
+    h: float,
+    n_sub: int,
+    ld_min: float,
+    ld_time: float,
+    tau: float,
+    max_out: int,
+) -> tuple[FloatArray, FloatArray, bool]:  # pragma: no cover - compiled by numba
+    """Substep loop: projection, pure pursuit, speed control, bicycle integration.
+
+    Returns the per-output-step samples ``(x, y, yaw, v, steer, arc, limit)``, the per-step
+    extremes ``(max cross-track, max speed, max speed - limit)`` and whether the car stopped
+    at the end of the route.
+    """
     n = px.size
     s_end = (n - 1) * ds
     out = np.zeros((max_out + 1, 7))
