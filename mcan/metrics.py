@@ -93,7 +93,7 @@ def align(gt: ArrayLike, est: ArrayLike, alignment: Alignment | str = Alignment.
     if mode is Alignment.NONE:
         return e.copy()
     if mode is Alignment.ORIGIN:
-        return e - e[0] + g[0]
+        return np.asarray(e - e[0] + g[0])
     rot, t = umeyama_se2(e, g)
     return np.asarray(e @ rot.T + t)
 

@@ -153,7 +153,7 @@ def sheet_iterate_full(x: FloatArray, sx: float, sy: float, params: NetworkParam
     norm = float(np.sqrt((out * out).sum()))
     if not (norm > 0.0 and math.isfinite(norm)):
         raise NetworkCollapseError("attractor activity collapsed (all zero or not finite)")
-    return out / norm
+    return np.asarray(out / norm)
 
 
 # --------------------------------------------------------------------------------------------
@@ -376,7 +376,7 @@ def _decode_axis_window(x: FloatArray, bbox: IntArray, axis: int) -> float:
     pos = math.atan2(s, c) * n / (2.0 * math.pi)
     if pos < 0.0:
         pos += n
-    return pos
+    return float(pos)
 
 
 def decode_axis(x: FloatArray, axis: int) -> float:

@@ -333,7 +333,7 @@ class Tracker:
     @property
     def ring_activity(self) -> FloatArray:
         """Copy of the head-direction ring's activity, shape ``(ring_neurons,)``."""
-        return self._ring[0].copy()
+        return np.array(self._ring[0])
 
     @property
     def wraps(self) -> NDArray[np.int64]:

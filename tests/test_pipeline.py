@@ -1,0 +1,152 @@
+"""The Hydra pipeline: configs compose, stages run at tiny size, sweeps summarise, errors are named."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from omegaconf import DictConfig
+from omegaconf.errors import ValidationError
+
+from pipeline.common import StageError
+from pipeline.run import CONF_DIR, run
+from pipeline.schema import register
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = Path(CONF_DIR)
+TINY = [
+    "data.n_drives=1", "data.length_km=0.6", "data.plot_map=false", "logs=off", "progress=false",
+    "model.trackers.single.size=48", "model.trackers.multi.size=32",
+]
+
+
+def cfg_of(*overrides: str, hydra: bool = False) -> DictConfig:
+    register()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides), return_hydra_config=hydra)
+
+
+@pytest.mark.parametrize(
+    ("group", "option"),
+    [(p.parent.name, p.stem) for p in sorted(CONF.glob("*/*.yaml")) if p.parent.name not in ("experiment", "city")]
+    + [("city", p.stem) for p in sorted((CONF / "city").glob("*.yaml")) if p.stem != "local"],
+)
+def test_every_group_option_composes(group: str, option: str) -> None:
+    cfg = cfg_of(f"{group}={option}")
+    assert group in cfg
+
+
+@pytest.mark.parametrize("experiment", sorted(p.stem for p in (CONF / "experiment").glob("*.yaml")))
+def test_every_experiment_preset_composes(experiment: str) -> None:
+    cfg = cfg_of(f"experiment={experiment}", hydra=True)
+    assert cfg.experiment_name == experiment
+    text = (CONF / "experiment" / f"{experiment}.yaml").read_text().splitlines()
+    assert text[0] == "# @package _global_"
+    assert any("python -m pipeline" in line or "make " in line for line in text[:6])
+    if "sweep" in experiment:
+        assert cfg.hydra.sweeper.params
+
+
+def test_local_city_needs_a_source() -> None:
+    cfg = cfg_of("city=local", "city.source=/data/map.osm.pbf")
+    assert cfg.city.source == "/data/map.osm.pbf"
+
+
+def test_typo_and_wrong_type_fail_at_compose_time() -> None:
+    with pytest.raises(ConfigCompositionException) as info:
+        cfg_of("network.sheet.gama=0.3")
+    assert "Key 'gama' not in 'ParamsConf'" in str(info.value.__cause__)
+    with pytest.raises(ConfigCompositionException) as info:
+        cfg_of("network.sheet.excitation_radius=abc")
+    assert isinstance(info.value.__cause__, ValidationError) and "excitation_radius" in str(info.value.__cause__)
+    with pytest.raises(ConfigCompositionException):
+        cfg_of("model=nosuchmodel")
+
+
+def test_typo_in_a_yaml_file_fails_at_compose_time(tmp_path: Path) -> None:
+    import shutil
+
+    conf = tmp_path / "conf"
+    shutil.copytree(CONF, conf)
+    (conf / "network" / "typo.yaml").write_text(
+        "sheet: {activation_radius: 4, excitation_radius: 2, gamma: 0.5, phii: 0.002, iterations: 2}\n"
+        "ring: {activation_radius: 4, excitation_radius: 3, gamma: 3.0, phi: 0.005, iterations: 2}\n"
+    )
+    register()
+    with (
+        initialize_config_dir(config_dir=str(conf), version_base="1.3"),
+        pytest.raises(ConfigCompositionException) as info,
+    ):
+        compose(config_name="config", overrides=["network=typo"])
+    assert "phii" in str(info.value.__cause__) or "phii" in str(info.value)
+
+
+def test_stages_run_tiny_and_write_their_files(tmp_path: Path) -> None:
+    cfg = cfg_of(*TINY, "data.sources=[city]")
+    res = run(cfg, tmp_path)
+    for f in ("config.yaml", "data/index.csv", "params/network.yaml", "estimates/index.csv", "metrics.csv",
+              "metrics.json", "report.md", "timings.json"):
+        assert (tmp_path / f).is_file(), f
+    metrics = pd.read_csv(tmp_path / "metrics.csv")
+    assert set(metrics.model) == {"single", "multi"} and (metrics.status == "ok").all()
+    assert res["objective"] == pytest.approx(metrics[metrics.model == "multi"].paper_ate_per_m.mean())
+    assert list((tmp_path / "figures").glob("trajectories_*.png"))
+    # a stage alone on the folder of an earlier run
+    later = tmp_path / "later"
+    res2 = run(cfg_of(*TINY, "stages=[score]", f"input={tmp_path}"), later)
+    pd.testing.assert_frame_equal(pd.read_csv(later / "metrics.csv"), metrics)
+    assert res2["objective"] == res["objective"]
+
+
+def test_same_seed_same_metrics(tmp_path: Path) -> None:
+    a = run(cfg_of(*TINY, "report.figures=false"), tmp_path / "a")
+    b = run(cfg_of(*TINY, "report.figures=false"), tmp_path / "b")
+    cols = ["model", "drive", "paper_ate_per_m", "ate", "ate_se2", "max_error"]
+    pd.testing.assert_frame_equal(a["score"]["metrics"][cols], b["score"]["metrics"][cols])
+    c = run(cfg_of(*TINY, "report.figures=false", "seed=1"), tmp_path / "c")
+    assert not c["score"]["metrics"].paper_ate_per_m.equals(a["score"]["metrics"].paper_ate_per_m)
+
+
+def test_reproduce_protocol_tiny(tmp_path: Path, paper_root: Path, kitti00: Path) -> None:
+    cfg = cfg_of(*TINY, "experiment=reproduce", "logs=off", "data.paper_paths={Berlin: 2, Tokyo: 1, Brisbane: 7}",
+                 "data.kitti_sequences=[4, 11]", "report.speed_ranges=[5, 20]", "network=default",
+                 "data.max_steps=200")
+    res = run(cfg, tmp_path)
+    t1 = pd.read_csv(tmp_path / "table1.csv")
+    assert list(t1.columns) == ["dataset", "model", "ate_per_m_mean", "ate_per_m_std", "n_paths", "paper_mean",
+                                "paper_std"]
+    assert set(t1.dataset) == {"Berlin", "Tokyo", "kitti"}
+    assert t1.set_index(["dataset", "model"]).loc[("Berlin", "multi"), "n_paths"] == 2
+    skipped = pd.read_csv(tmp_path / "data" / "skipped.csv")
+    assert {"Brisbane", "NewYork", "kitti"} <= set(skipped.dataset)  # absent files are skipped, not errors
+    assert (tmp_path / "table1.md").read_text().count("|") > 20
+    assert res["speed_range"] is not None and (tmp_path / "speed_range.csv").is_file()
+
+
+def test_missing_data_is_named(tmp_path: Path) -> None:
+    cfg = cfg_of(*TINY, "data=kitti", "data.kitti_root=/nonexistent/kitti", "data.kitti_sequences=[0]")
+    with pytest.raises(StageError, match=r"/nonexistent/kitti/poses/00\.txt not found"):
+        run(cfg, tmp_path)
+    with pytest.raises(StageError, match="input="):
+        run(cfg_of(*TINY, "stages=[score]"), tmp_path / "empty")
+    with pytest.raises(StageError, match="unknown stage"):
+        run(cfg_of(*TINY, "stages=[trak]"), tmp_path / "x")
+
+
+def test_two_job_multirun_writes_summary(tmp_path: Path) -> None:
+    sweep = tmp_path / "sweep"
+    tiny = [o for o in TINY if not o.startswith("model.trackers.single")]
+    cmd = [sys.executable, "-m", "pipeline", "--multirun", "experiment=grid_sweep", *tiny,
+           "network.sheet.gamma=0.4,0.6", "network.sheet.excitation_radius=2",
+           f"hydra.sweep.dir={sweep}"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600, check=False)
+    assert out.returncode == 0, out.stderr[-3000:]
+    summary = pd.read_csv(sweep / "summary.csv")
+    assert len(summary) == 2 and (summary.status == "ok").all()
+    assert summary.objective.is_monotonic_increasing
+    assert set(summary["network.sheet.gamma"].astype(str)) == {"0.4", "0.6"}
