@@ -617,6 +617,7 @@ def plot_fitness(path: Path, histories: Mapping[str, list[dict[str, Any]]]) -> P
     """The paper's Fig. 8: fitness (-SAD) per generation, ring [left] and sheets [right]."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
 
     fig = Figure(figsize=(10, 4), layout="constrained")
     FigureCanvasAgg(fig)
@@ -626,6 +627,7 @@ def plot_fitness(path: Path, histories: Mapping[str, list[dict[str, Any]]]) -> P
         hist = histories.get(t)
         ax.set_title(titles[t])
         ax.set_xlabel("generation")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_ylabel("fitness (-SAD)")
         if not hist:
             ax.text(
