@@ -177,13 +177,9 @@ class McapSink:
         Uncompressed bytes per chunk.
     """
 
-    def __init__(
-        self, path: str | Path, *, compression: str = "zstd", chunk_size: int = 1 << 20
-    ) -> None:
+    def __init__(self, path: str | Path, *, compression: str = "zstd", chunk_size: int = 1 << 20) -> None:
         if compression not in _COMPRESSION:
-            raise ValueError(
-                f"McapSink: compression must be one of {sorted(_COMPRESSION)}, got {compression!r}"
-            )
+            raise ValueError(f"McapSink: compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
         self.path = Path(path)
         self.compression = compression
         self.chunk_size = int(chunk_size)
@@ -198,18 +194,14 @@ class McapSink:
         self._meta = meta
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = self.path.open("wb")
-        w = Writer(
-            self._file, chunk_size=self.chunk_size, compression=_COMPRESSION[self.compression]
-        )
+        w = Writer(self._file, chunk_size=self.chunk_size, compression=_COMPRESSION[self.compression])
         self._writer = w
         w.start(profile="", library="mcan")
         pose_sid = mcap_protobuf.schema.register_schema(w, PoseInFrame)
         for topic in TOPICS["light"][:2]:
             self._channel(topic, MessageEncoding.Protobuf, pose_sid)
         for topic, schema in (("/velocity", _VELOCITY_SCHEMA), ("/metrics", _METRICS_SCHEMA)):
-            sid = w.register_schema(
-                schema["title"], SchemaEncoding.JSONSchema, json.dumps(schema).encode()
-            )
+            sid = w.register_schema(schema["title"], SchemaEncoding.JSONSchema, json.dumps(schema).encode())
             self._channel(topic, MessageEncoding.JSON, sid)
         if meta.settings.snapshots:
             img_sid = mcap_protobuf.schema.register_schema(w, RawImage)
@@ -245,23 +237,14 @@ class McapSink:
             "ring_neurons": str(meta.ring_neurons),
             "time": "log_time = step * dt (simulated time)",
         }
-        run.update(
-            {
-                k: v if isinstance(v, str) else json.dumps(v, sort_keys=True)
-                for k, v in meta.extra.items()
-            }
-        )
+        run.update({k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in meta.extra.items()})
         w.add_metadata("run", run)
-        w.add_metadata(
-            "config", {"json": json.dumps(meta.config, sort_keys=True), "sha256": meta.config_hash}
-        )
+        w.add_metadata("config", {"json": json.dumps(meta.config, sort_keys=True), "sha256": meta.config_hash})
         w.add_metadata("versions", dict(meta.versions))
         # cached message parts
         self._img_head: dict[tuple[str, int, int], bytes] = {}
 
-    def _channel(
-        self, topic: str, encoding: str, sid: int, metadata: dict[str, str] | None = None
-    ) -> int:
+    def _channel(self, topic: str, encoding: str, sid: int, metadata: dict[str, str] | None = None) -> int:
         assert self._writer is not None
         cid = self._writer.register_channel(topic, encoding, sid, metadata or {})
         self._ch[topic] = cid
@@ -302,8 +285,7 @@ class McapSink:
                     c_met,
                     t,
                     (
-                        f'{{"step":{steps[i]},"error_m":{_num(err[i])},"scale_index":{k},'
-                        f'"scale_m":{scales[k]!r}}}'
+                        f'{{"step":{steps[i]},"error_m":{_num(err[i])},"scale_index":{k},"scale_m":{scales[k]!r}}}'
                     ).encode(),
                 )
             else:
@@ -315,9 +297,7 @@ class McapSink:
         key = (frame_id, h, w)
         tail = self._img_head.get(key)
         if tail is None:
-            tail = RawImage(
-                frame_id=frame_id, width=w, height=h, encoding="32FC1", step=4 * w
-            ).SerializeToString()
+            tail = RawImage(frame_id=frame_id, width=w, height=h, encoding="32FC1", step=4 * w).SerializeToString()
             tail += b"\x32" + _varint(4 * w * h)  # field 6 (data), length-delimited
             self._img_head[key] = tail
         self._add(self._ch[topic], ns, b"".join((_timestamp_field(ns), tail, arr.data)))

@@ -74,13 +74,8 @@ def blueprint(n_scales: int, *, snapshots: bool = True) -> rrb.Blueprint:
     ]
     if not snapshots:
         return rrb.Blueprint(rrb.Grid(*right), collapse_panels=True)
-    sheets = [
-        rrb.Spatial2DView(origin=f"/activity/scale{k}", name=f"sheet {k} activity")
-        for k in range(n_scales)
-    ]
-    ring = rrb.Spatial2DView(
-        origin="/hd_ring", contents="/hd_ring/polar", name="head-direction ring"
-    )
+    sheets = [rrb.Spatial2DView(origin=f"/activity/scale{k}", name=f"sheet {k} activity") for k in range(n_scales)]
+    ring = rrb.Spatial2DView(origin="/hd_ring", contents="/hd_ring/polar", name="head-direction ring")
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Grid(*sheets, ring),
@@ -113,9 +108,7 @@ class RerunSink:
         Rerun recording id (default: the drive name and the configuration hash).
     """
 
-    def __init__(
-        self, path: str | Path, *, float16: bool = False, recording_id: str | None = None
-    ) -> None:
+    def __init__(self, path: str | Path, *, float16: bool = False, recording_id: str | None = None) -> None:
         self.path = Path(path)
         self.dtype = np.float16 if float16 else np.float32
         self.recording_id = recording_id
@@ -156,9 +149,7 @@ class RerunSink:
         rec.log("/world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
         rec.log(
             "/world/truth/path",
-            rr.LineStrips2D(
-                [drive.xy], colors=[_COLORS["truth"]], radii=[-1.5], labels=["ground truth"]
-            ),
+            rr.LineStrips2D([drive.xy], colors=[_COLORS["truth"]], radii=[-1.5], labels=["ground truth"]),
             static=True,
         )
         for name in ("truth", "estimate"):
@@ -202,9 +193,7 @@ class RerunSink:
             json.dumps(self._meta.config, indent=1, sort_keys=True),
             "```",
         ]
-        self._rec.log(
-            "/run", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True
-        )
+        self._rec.log("/run", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
 
     def on_steps(self, block: StepBlock) -> None:
         if len(block):
@@ -244,12 +233,8 @@ class RerunSink:
             indexes=idx_m,
             columns=rr.Scalars.columns(scalars=b.scale_index[moved].astype(np.float64)),
         )
-        rec.send_columns(
-            "/velocity/v", indexes=idx_m, columns=rr.Scalars.columns(scalars=b.v[moved])
-        )
-        rec.send_columns(
-            "/velocity/w", indexes=idx_m, columns=rr.Scalars.columns(scalars=b.w[moved])
-        )
+        rec.send_columns("/velocity/v", indexes=idx_m, columns=rr.Scalars.columns(scalars=b.v[moved]))
+        rec.send_columns("/velocity/w", indexes=idx_m, columns=rr.Scalars.columns(scalars=b.w[moved]))
         for name, x, y in (("truth", b.true_x, b.true_y), ("estimate", b.est_x, b.est_y)):
             rec.send_columns(
                 f"/world/{name}/position",
@@ -279,10 +264,7 @@ class RerunSink:
         for k, crops in enumerate(self._crops):
             ent = f"/activity/scale{k}/bump"
             fmts = [
-                rr.components.ImageFormat(
-                    width=c[0].shape[1], height=c[0].shape[0], channel_datatype=ch
-                )
-                for c in crops
+                rr.components.ImageFormat(width=c[0].shape[1], height=c[0].shape[0], channel_datatype=ch) for c in crops
             ]
             bufs = [np.ascontiguousarray(c[0]).view(np.uint8).ravel() for c in crops]
             rec.log(
@@ -290,9 +272,7 @@ class RerunSink:
                 rr.DepthImage.from_fields(colormap="viridis", depth_range=[0.0, vmax], meter=1.0),
                 static=True,
             )
-            rec.send_columns(
-                ent, indexes=idx, columns=rr.DepthImage.columns(buffer=bufs, format=fmts)
-            )
+            rec.send_columns(ent, indexes=idx, columns=rr.DepthImage.columns(buffer=bufs, format=fmts))
             trans = np.array([[c[1], c[2], 0.0] for c in crops], dtype=np.float32)
             rec.send_columns(ent, indexes=idx, columns=rr.Transform3D.columns(translation=trans))
         rings = np.stack(self._rings)
@@ -323,9 +303,7 @@ class RerunSink:
             rr.LineStrips2D.from_fields(colors=[[230, 60, 40]], radii=[-2.0]),
             static=True,
         )
-        rec.send_columns(
-            "/hd_ring/polar", indexes=idx, columns=rr.LineStrips2D.columns(strips=list(strips))
-        )
+        rec.send_columns("/hd_ring/polar", indexes=idx, columns=rr.LineStrips2D.columns(strips=list(strips)))
         rec.log(
             "/hd_ring/unit",
             rr.LineStrips2D(
@@ -352,8 +330,7 @@ class RerunSink:
                 rec.log(
                     "/run/status",
                     rr.TextLog(
-                        f"run {status['status']}: {status.get('error_type', '')}: "
-                        f"{status.get('error', '')}",
+                        f"run {status['status']}: {status.get('error_type', '')}: {status.get('error', '')}",
                         level=rr.TextLogLevel.ERROR,
                     ),
                 )
