@@ -522,7 +522,7 @@ def run_ga(
         state = GAState(
             generation=0,
             population=pop,
-            rng_state=gen.bit_generator.state,
+            rng_state=dict(gen.bit_generator.state),
             bit_generator=type(gen.bit_generator).__name__,
         )
     else:
@@ -548,7 +548,7 @@ def run_ga(
         state = GAState(
             generation=g + 1,
             population=new_pop,
-            rng_state=gen.bit_generator.state,
+            rng_state=dict(gen.bit_generator.state),
             bit_generator=state.bit_generator,
             history=[*state.history, record],
             last_population=state.population.copy(),
