@@ -410,7 +410,9 @@ class Tracker:
             pos = 0
             for end in range(1, t_total + 1, int(snapshot_every)):  # snapshots after steps 0, k, 2k, ...
                 self._advance(va[pos:end], wa[pos:end], out, pos)
-                on_snapshot(end - 1, self)
+                i = end - 1
+                self._pose = Pose(float(out["x"][i]), float(out["y"][i]), float(out["h"][i]), int(out["scale"][i]))
+                on_snapshot(i, self)
                 pos = end
             if pos < t_total:
                 self._advance(va[pos:], wa[pos:], out, pos)

@@ -150,3 +150,20 @@ def test_two_job_multirun_writes_summary(tmp_path: Path) -> None:
     assert len(summary) == 2 and (summary.status == "ok").all()
     assert summary.objective.is_monotonic_increasing
     assert set(summary["network.sheet.gamma"].astype(str)) == {"0.4", "0.6"}
+
+
+def test_optuna_sweep_records_a_failed_job_and_goes_on(tmp_path: Path) -> None:
+    sweep = tmp_path / "optuna"
+    tiny = [o for o in TINY if not o.startswith("model.trackers.single")]
+    cmd = [sys.executable, "-m", "pipeline", "--multirun", "experiment=optuna_sweep", *tiny,
+           "hydra.sweeper.n_trials=4", "network.sheet.excitation_radius=choice(2,60)",  # 60 is out of range
+           f"hydra.sweep.dir={sweep}"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600, check=False)
+    assert out.returncode == 0, out.stderr[-3000:]
+    summary = pd.read_csv(sweep / "summary.csv")
+    assert len(summary) == 4
+    bad = summary[summary["network.sheet.excitation_radius"] == 60]
+    assert (bad.status == "failed").all() and bad.objective.isna().all()
+    good = summary[summary["network.sheet.excitation_radius"] == 2]
+    assert (good.status == "ok").all()
+    assert (sweep / "optimization_results.yaml").is_file()

@@ -94,9 +94,11 @@ def test_streaming_equals_batch() -> None:
 def test_snapshot_callback_steps() -> None:
     tr = Tracker(TrackerConfig(scales=(1.0, 4.0), size=32))
     seen: list[int] = []
+    poses: list[float] = []
     res = tr.run(np.ones(25), np.zeros(25), snapshot_every=10,
-                 on_snapshot=lambda t, trk: seen.append(t) or None)
+                 on_snapshot=lambda t, trk: seen.append(t) or poses.append(trk.pose.x))
     assert seen == [0, 10, 20]
+    np.testing.assert_array_equal(poses, res.x[[1, 11, 21]])
     full = Tracker(TrackerConfig(scales=(1.0, 4.0), size=32)).run(np.ones(25), np.zeros(25))
     np.testing.assert_array_equal(res.x, full.x)
 
