@@ -17,13 +17,13 @@ from pathlib import Path
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from mcan.io import load_kitti_drive  # noqa: E402
-from mcan.metrics import paper_ate_per_m  # noqa: E402
-from mcan.network import bbox_of, excitation_kernel, sheet_iterate_full, sheet_iterate_local  # noqa: E402
-from mcan.reference import run_reference  # noqa: E402
-from mcan.tracker import Tracker, TrackerConfig  # noqa: E402
+from mcan.io import load_kitti_drive
+from mcan.metrics import paper_ate_per_m
+from mcan.network import bbox_of, excitation_kernel, sheet_iterate_full, sheet_iterate_local
+from mcan.reference import run_reference
+from mcan.tracker import Tracker, TrackerConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 KITTI = ROOT.parent / "shared" / "data" / "kitti" / "poses" / "00.txt"

@@ -75,12 +75,12 @@ class NetworkParams:
 
     # short aliases matching the paper's symbols
     @property
-    def A(self) -> int:  # noqa: N802 - the paper's symbol
+    def A(self) -> int:
         """Activation radius A (neurons)."""
         return self.activation_radius
 
     @property
-    def E(self) -> int:  # noqa: N802 - the paper's symbol
+    def E(self) -> int:
         """Excitation radius E (neurons)."""
         return self.excitation_radius
 

@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike
 
 from mcan.drive import validate_velocities
 from mcan.network import decode_axis, sheet_iterate_full
-from mcan.tracker import TrackResult, Tracker
+from mcan.tracker import Tracker, TrackResult
 
 __all__ = ["run_reference"]
 

@@ -145,7 +145,7 @@ class GAConf:
     mutation_rate: float = 0.5
     keep_parents: bool = True
     steps: int = 300  # steps of every fitness drive
-    ring_w_max: float = 0.2  # rad/step, ring fitness: w ~ U(-ring_w_max, ring_w_max)
+    ring_w_max: float = math.pi  # rad/step, ring fitness: w ~ U(-ring_w_max, ring_w_max)
     sheet_v_range: list[float] = field(default_factory=lambda: [0.0, 20.0])  # m/step
     sheet_w_max: float = 0.1  # rad/step
     ring_sheet_size: int = 16
