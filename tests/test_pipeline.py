@@ -167,3 +167,11 @@ def test_optuna_sweep_records_a_failed_job_and_goes_on(tmp_path: Path) -> None:
     good = summary[summary["network.sheet.excitation_radius"] == 2]
     assert (good.status == "ok").all()
     assert (sweep / "optimization_results.yaml").is_file()
+
+
+@pytest.mark.parametrize(("preset", "plugin"), [("slurm", "hydra_plugins.hydra_submitit_launcher"),
+                                                ("ray", "hydra_plugins.hydra_ray_launcher")])
+def test_cluster_presets_compose_when_their_launcher_is_installed(preset: str, plugin: str) -> None:
+    pytest.importorskip(plugin, reason=f"the optional launcher for +cluster={preset} is not installed")
+    cfg = cfg_of("experiment=optuna_sweep", f"+cluster={preset}", hydra=True)
+    assert preset in cfg.hydra.launcher._target_.lower()

@@ -1,6 +1,7 @@
 # @package _global_
 # Optuna (TPE) sweep over the sheet parameters, minimising the multiscale mean paper ATE/m on
-# a short simulated drive set, two jobs at a time with the joblib launcher.
+# a short simulated drive set; trials run in parallel with the joblib launcher (one per core;
+# hydra.launcher.n_jobs=N to change).
 #   make sweep                (= python -m pipeline --multirun experiment=optuna_sweep)
 #   make sweep ARGS='hydra.sweeper.n_trials=40 data.n_drives=4'
 # A failed job is recorded (Optuna marks the trial failed) and the sweep goes on; the summary
@@ -34,8 +35,6 @@ hydra:
       network.sheet.gamma: interval(0.05, 1.0)
       network.sheet.phi: tag(log, interval(1.0e-4, 5.0e-3))
       network.sheet.excitation_radius: range(1, 4)
-  launcher:
-    n_jobs: 2
   callbacks:
     summary:
       _target_: pipeline.sweep.SweepSummary
