@@ -32,6 +32,7 @@ bench: $(STAMP)  ## benchmarks: tracker, simulator, GA, logging -> outputs/bench
 	$(PY) bench/bench_core.py
 	@for b in bench/bench_csn.py bench/bench_logging.py bench/bench_ga.py; do \
 	  if [ -f $$b ]; then echo; echo "== $$b"; $(PY) $$b || exit 1; fi; done
+	@echo; echo "== summary"; $(PY) bench/summary.py
 
 sweep: $(STAMP)  ## Optuna sweep over network parameters (minimises multiscale ATE/m)
 	$(PY) -m pipeline --multirun experiment=optuna_sweep $(ARGS)

@@ -19,6 +19,7 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import numpy as np
 
+from mcan.errors import ConfigError, NetworkCollapseError
 from mcan.io import load_kitti_drive
 from mcan.metrics import paper_ate_per_m
 from mcan.network import bbox_of, excitation_kernel, sheet_iterate_full, sheet_iterate_local
@@ -73,6 +74,34 @@ def sheet_update_us(n: int, *, full: bool, repeat: int = 2000) -> float:
     return (time.perf_counter() - t) / repeat * 1e6
 
 
+def ga_generation_s(*, numpy_reference: bool, population: int = 24, steps: int = 300) -> float:
+    """Wall time of one GA generation's fitness evaluations (sheets, multiscale), one process.
+
+    ``numpy_reference`` runs the same fitness with the plain-numpy tracker
+    (:func:`mcan.reference.run_reference`); both build their trackers (gain calibration) alike.
+    """
+    from mcan.drive import integrate
+    from mcan.fitness import draw_velocities, params_from_genome
+    from mcan.ga import PAPER_GENES, init_population
+    from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET
+
+    rng = np.random.default_rng(0)
+    v, w = draw_velocities(rng, steps)
+    gx, gy, _ = integrate(v, w)
+    names = [g.name for g in PAPER_GENES]
+    pop = init_population(PAPER_GENES, population, rng)
+    t = time.perf_counter()
+    for genome in pop:
+        params = params_from_genome(dict(zip(names, genome, strict=True)), DEFAULT_SHEET)
+        try:
+            tr = Tracker(TrackerConfig.multiscale(sheet=params, ring=DEFAULT_RING))
+            res = run_reference(tr, v, w) if numpy_reference else tr.run(v, w)
+            float(np.sum(np.abs(res.x - gx) + np.abs(res.y - gy)))
+        except (NetworkCollapseError, ConfigError):  # a collapsing genome scores worst, as in the GA
+            pass
+    return time.perf_counter() - t
+
+
 def peak_rss_mb() -> float:
     """Peak RSS of a fresh process that tracks KITTI 00 with the multiscale tracker, logging off."""
     code = (
@@ -120,6 +149,8 @@ def main() -> int:
         res[f"sheet_update_numpy_us_n{n}"] = sheet_update_us(n, full=True)
     res["n400_over_n100"] = res["sheet_update_us_n400"] / res["sheet_update_us_n100"]
     res["n400_over_n100_numpy"] = res["sheet_update_numpy_us_n400"] / res["sheet_update_numpy_us_n100"]
+    res["ga_generation_1proc_s"] = ga_generation_s(numpy_reference=False)
+    res["ga_generation_1proc_numpy_s"] = ga_generation_s(numpy_reference=True)
     res["peak_rss_mb"] = peak_rss_mb()
     OUT.parent.mkdir(parents=True, exist_ok=True)
     old = json.loads(OUT.read_text()) if OUT.is_file() else {}
@@ -136,6 +167,8 @@ def main() -> int:
         ("sheet update, N=200 (us)", "sheet_update_us_n200", "sheet_update_numpy_us_n200", False),
         ("sheet update, N=400 (us)", "sheet_update_us_n400", "sheet_update_numpy_us_n400", False),
         ("time N=400 / time N=100", "n400_over_n100", "n400_over_n100_numpy", None),
+        ("GA generation, 24 genomes x 300 steps, 1 process (s)", "ga_generation_1proc_s",
+         "ga_generation_1proc_numpy_s", False),
     ]
     for label, a, b, higher in rows:
         va, vb = float(res[a]), float(res[b])

@@ -39,7 +39,6 @@ import math
 import numba
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from mcan.errors import NetworkCollapseError
 from mcan.params import NetworkParams
@@ -142,6 +141,8 @@ def sheet_iterate_full(x: FloatArray, sx: float, sy: float, params: NetworkParam
     NetworkCollapseError
         If no activity is left after rectification, or it is not finite.
     """
+    from scipy import ndimage  # the reference only; the compiled update does not need scipy
+
     k = excitation_kernel(params.excitation_radius)
     cf = params.gamma * shift_bilinear(x, sx, sy)
     eps = ndimage.convolve1d(cf, k, axis=1, mode="wrap")
