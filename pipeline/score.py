@@ -88,7 +88,8 @@ def score(cfg: Config, run_dir: Path) -> dict[str, Any]:
         "per_drive": [{k: _finite(v) for k, v in r.items()} for r in metrics.to_dict("records")],
     }, run_dir / "metrics.json")
     figures = _figures(cfg, run_dir, metrics, pairs) if cfg.report.figures else []
-    figures += [p for p in (run_dir / "figures" / "speed_range.png", run_dir / "tune" / "ga_fitness.png") if p.is_file()]
+    extra = (run_dir / "figures" / "speed_range.png", run_dir / "tune" / "ga_fitness.png")
+    figures += [p for p in extra if p.is_file()]
     write_text_atomic(run_dir / "report.md", _report(cfg, run_dir, summary, table1, figures))
     if table1 is not None:
         write_csv_atomic(table1, run_dir / "table1.csv")

@@ -33,7 +33,8 @@ def cfg_of(*overrides: str, hydra: bool = False) -> DictConfig:
 
 @pytest.mark.parametrize(
     ("group", "option"),
-    [(p.parent.name, p.stem) for p in sorted(CONF.glob("*/*.yaml")) if p.parent.name not in ("experiment", "city", "cluster")]
+    [(p.parent.name, p.stem) for p in sorted(CONF.glob("*/*.yaml"))
+     if p.parent.name not in ("experiment", "city", "cluster")]
     + [("city", p.stem) for p in sorted((CONF / "city").glob("*.yaml")) if p.stem != "local"],
 )
 def test_every_group_option_composes(group: str, option: str) -> None:
