@@ -13,11 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-import yaml
 
-from mcan.errors import DataFormatError
 from mcan.params import NetworkParams
 from mcan.tracker import TrackerConfig
+from pipeline.files import load_network_yaml, network_yaml_text, write_text_atomic
 from pipeline.schema import Config, NetworkConf, ParamsConf
 
 log = logging.getLogger("pipeline")
@@ -50,15 +49,6 @@ def find_input(cfg: Config, run_dir: Path, rel: Path) -> Path:
     raise StageError(f"{rel} not found in {run_dir}; run the stage that makes it first, or pass input=<run folder>")
 
 
-def write_text_atomic(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` via a temporary file and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path
-
-
 def write_csv_atomic(frame: pd.DataFrame, path: Path) -> Path:
     """Write a table as CSV atomically."""
     return write_text_atomic(path, frame.to_csv(index=False))
@@ -79,21 +69,15 @@ def network_params(net: NetworkConf) -> tuple[NetworkParams, NetworkParams]:
     return to_params(net.sheet), to_params(net.ring)
 
 
-def load_network_yaml(path: Path) -> NetworkConf:
-    """Read a network parameter file (``sheet:`` and ``ring:`` mappings)."""
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise DataFormatError(f"{path}: cannot read network parameters ({exc})") from exc
-    if not isinstance(data, dict) or "sheet" not in data or "ring" not in data:
-        raise DataFormatError(f"{path}: a network parameter file needs 'sheet' and 'ring' mappings")
-    return NetworkConf(sheet=ParamsConf(**data["sheet"]), ring=ParamsConf(**data["ring"]), source=str(path))
+def network_conf(path: Path) -> NetworkConf:
+    """A network parameter file (``conf/network/*.yaml`` format) as a :class:`NetworkConf`."""
+    sheet, ring = load_network_yaml(path)
+    return NetworkConf(sheet=ParamsConf(**sheet.to_dict()), ring=ParamsConf(**ring.to_dict()), source=str(path))
 
 
-def network_yaml(net: NetworkConf, header: str = "") -> str:
-    """A network parameter file's text."""
-    body = yaml.safe_dump({"sheet": asdict(net.sheet), "ring": asdict(net.ring)}, sort_keys=False)
-    return "".join(f"# {line}\n" for line in header.splitlines()) + body
+def network_text(net: NetworkConf, header: str = "") -> str:
+    """The parameter file text of a :class:`NetworkConf`."""
+    return network_yaml_text(*network_params(net), header.splitlines())
 
 
 def tracker_configs(cfg: Config, net: NetworkConf) -> dict[str, TrackerConfig]:

@@ -19,7 +19,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from pipeline.common import StageError, load_network_yaml, write_json_atomic, write_text_atomic
+from pipeline.common import StageError, network_conf, write_json_atomic, write_text_atomic
 from pipeline.schema import Config, register, to_object
 
 log = logging.getLogger("pipeline")
@@ -73,7 +73,7 @@ def run(cfg: DictConfig | Config, run_dir: str | Path) -> dict[str, Any]:
             results[stage] = generate(c, run_dir)
         elif stage == "tune":
             results[stage] = _tune(c, run_dir)
-            network = load_network_yaml(run_dir / "tune" / "tuned_network.yaml")
+            network = network_conf(run_dir / "tune" / "tuned_network.yaml")
             network.source = "tuned in this run (tune/tuned_network.yaml)"
         elif stage == "track":
             from pipeline.track import track

@@ -28,7 +28,7 @@ from pipeline.common import (
     TRACK_INDEX,
     find_input,
     log,
-    network_yaml,
+    network_text,
     progress,
     safe_name,
     tracker_configs,
@@ -58,7 +58,7 @@ def track(cfg: Config, run_dir: Path, *, network: NetworkConf | None = None) -> 
     net = network or cfg.network
     index = pd.read_csv(find_input(cfg, run_dir, INDEX))
     data_root = find_input(cfg, run_dir, INDEX).parent.parent
-    write_text_atomic(run_dir / PARAMS, network_yaml(net, f"network parameters used by this run (from {net.source})"))
+    write_text_atomic(run_dir / PARAMS, network_text(net, f"network parameters used by this run (from {net.source})"))
     configs = tracker_configs(cfg, net)
     settings = None
     if cfg.logs.level != "off" and (cfg.logs.mcap or cfg.logs.rerun):

@@ -77,6 +77,7 @@ from mcan.fitness import draw_velocities, params_from_genome, ring_fitness, shee
 from mcan.ga import PAPER_GENES, GASettings, GAState, GeneSpec, Genome, genes_from_dicts, run_ga
 from mcan.params import NetworkParams
 from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET, TrackerConfig
+from pipeline.files import load_network_yaml, network_yaml_text, write_network_yaml, write_text_atomic
 
 __all__ = [
     "TuneSettings",
@@ -222,56 +223,6 @@ class TuneSettings:
         if unknown:
             raise ConfigError(f"tune: unknown setting(s) {sorted(unknown)}; valid: {sorted(names)}")
         return cls(**dict(d))
-
-
-# --------------------------------------------------------------------------------------------
-# network YAML
-# --------------------------------------------------------------------------------------------
-_KEY_ORDER = ("activation_radius", "excitation_radius", "gamma", "phi", "iterations")
-
-
-def _fmt(v: int | float) -> str:
-    if isinstance(v, int):
-        return str(v)
-    return np.format_float_positional(float(v), unique=True, trim="0")
-
-
-def network_yaml_text(sheet: NetworkParams, ring: NetworkParams, header: Sequence[str] = ()) -> str:
-    """The ``network`` config group text: header comment lines, then ``sheet:`` and ``ring:``."""
-    lines = [f"# {h}".rstrip() for h in header]
-    for name, p in (("sheet", sheet), ("ring", ring)):
-        d = p.to_dict()
-        lines.append(f"{name}: {{" + ", ".join(f"{k}: {_fmt(d[k])}" for k in _KEY_ORDER) + "}")
-    return "\n".join(lines) + "\n"
-
-
-def write_network_yaml(
-    path: Path, sheet: NetworkParams, ring: NetworkParams, header: Sequence[str] = ()
-) -> Path:
-    """Write :func:`network_yaml_text` to ``path`` atomically."""
-    _atomic_write(Path(path), network_yaml_text(sheet, ring, header))
-    return Path(path)
-
-
-def load_network_yaml(path: str | os.PathLike[str]) -> tuple[NetworkParams, NetworkParams]:
-    """Read a ``network`` config file and return ``(sheet, ring)`` parameters."""
-    import yaml
-
-    with Path(path).open() as fh:
-        d = yaml.safe_load(fh)
-    if not isinstance(d, dict) or "sheet" not in d or "ring" not in d:
-        raise ConfigError(f"{path}: a network config needs the keys 'sheet' and 'ring'")
-    return NetworkParams.from_dict(dict(d["sheet"])), NetworkParams.from_dict(dict(d["ring"]))
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with tmp.open("w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    tmp.replace(path)
 
 
 # --------------------------------------------------------------------------------------------
@@ -465,7 +416,7 @@ def run_tune(
             tick[0] = now
             st.history[-1]["wall_s"] = walls[-1]
             ck["states"][t] = st.to_dict()
-            _atomic_write(ck_path, json.dumps(ck))
+            write_text_atomic(ck_path, json.dumps(ck))
             h = st.history[-1]
             log.info(
                 "tune %s: generation %d/%d best %.4g mean %.4g std %.3g collapsed %d (%.2f s) "
@@ -563,7 +514,7 @@ def run_tune(
         "resumed_from": resumed_from,
         "collapsed_penalty": "-inf (ranked last, counted in n_collapsed, excluded from mean/std)",
     }
-    _atomic_write(files["settings"], json.dumps(_json_safe(info), indent=2) + "\n")
+    write_text_atomic(files["settings"], json.dumps(_json_safe(info), indent=2) + "\n")
     result["files"] = {k: str(v) for k, v in files.items()}
     return result
 

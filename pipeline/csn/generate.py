@@ -43,6 +43,7 @@ from pipeline.csn.errors import RouteError
 from pipeline.csn.network import StreetNetwork
 from pipeline.csn.noise import OdometryNoise, apply_noise
 from pipeline.csn.routes import plan_route, trim_route
+from pipeline.files import write_text_atomic
 
 log = logging.getLogger(__name__)
 
@@ -262,15 +263,6 @@ def summarize_drive(
     }
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def write_city_drives(
     net: StreetNetwork,
     out_dir: str | os.PathLike[str],
@@ -308,7 +300,7 @@ def write_city_drives(
     writer = csv.DictWriter(buf, fieldnames=list(SUMMARY_COLUMNS), lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    _write_text_atomic(out / "summary.csv", buf.getvalue())
+    write_text_atomic(out / "summary.csv", buf.getvalue())
     if plot:
         from pipeline.csn.plot import plot_city_map
 
