@@ -6,7 +6,7 @@ defaults:
   - data: city
   - city: helsinki
   - model: both
-  - network: default
+  - network: tuned
   - ga: paper
   - logs: full
   - _self_
