@@ -28,6 +28,22 @@ TARGET_RATIO = 1.5
 TARGET_MB = 100.0
 
 
+def pipeline_run_s(level: str, repeats: int = 2) -> float:
+    """Wall time of a whole pipeline run on KITTI 00 (multiscale) with ``logs=<level>``."""
+    import subprocess
+    import tempfile
+
+    best = float("inf")
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            cmd = [sys.executable, "-m", "pipeline", "data=kitti", "data.kitti_sequences=[0]", "model=multiscale",
+                   f"logs={level}", "report.figures=false", "progress=false", f"hydra.run.dir={tmp}"]
+            t = time.perf_counter()
+            subprocess.run(cmd, cwd=Path(__file__).resolve().parents[1], check=True, capture_output=True)
+            best = min(best, time.perf_counter() - t)
+    return best
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=3)
@@ -99,11 +115,16 @@ def main() -> int:
         )
     for key, val in costs.items():
         print(f"  {key}: {val:.1f}")
+    run_off, run_full = pipeline_run_s("off"), pipeline_run_s("full")
+    run_ratio = run_full / run_off
+    print(f"whole KITTI 00 pipeline run (python -m pipeline data=kitti, multiscale, best of 2): "
+          f"logs=off {run_off:.2f} s, logs=full {run_full:.2f} s, ratio {run_ratio:.2f}")
     total_mb = full["mcap_mb"] + full["rrd_mb"]
     ok_ratio = full["ratio"] <= TARGET_RATIO
     ok_size = total_mb < TARGET_MB
     print(
-        f"target ratio <= {TARGET_RATIO}: {'met' if ok_ratio else 'NOT met'} ({full['ratio']:.2f}); "
+        f"target ratio <= {TARGET_RATIO}: tracker loop {'met' if ok_ratio else 'NOT met'} ({full['ratio']:.2f}), "
+        f"whole run {'met' if run_ratio <= TARGET_RATIO else 'NOT met'} ({run_ratio:.2f}); "
         f"size < {TARGET_MB:.0f} MB: {'met' if ok_size else 'NOT met'} ({total_mb:.1f} MB)"
     )
     OUT.mkdir(parents=True, exist_ok=True)
@@ -115,6 +136,7 @@ def main() -> int:
         "cases": rows,
         "costs": costs,
         "total_full_mb": total_mb,
+        "pipeline_run_s": {"off": run_off, "full": run_full, "ratio": run_ratio},
         "targets": {"ratio": TARGET_RATIO, "ratio_met": ok_ratio, "size_mb": TARGET_MB, "size_met": ok_size},
         "sinks": [McapSink.__name__, RerunSink.__name__],
     }
