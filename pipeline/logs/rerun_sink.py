@@ -149,7 +149,8 @@ class RerunSink:
         rec.log("/world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
         rec.log(
             "/world/truth/path",
-            rr.LineStrips2D([drive.xy], colors=[_COLORS["truth"]], radii=[-1.5], labels=["ground truth"]),
+            rr.LineStrips2D([drive.xy], colors=[_COLORS["truth"]], radii=[-1.5], labels=["ground truth"],
+                            draw_order=10.0),
             static=True,
         )
         for name in ("truth", "estimate"):
@@ -248,6 +249,7 @@ class RerunSink:
                 colors=[_COLORS["estimate"]],
                 radii=[-1.5],
                 labels=["estimate"],
+                draw_order=20.0,  # the estimate on top of the truth
             ),
             static=True,
         )
