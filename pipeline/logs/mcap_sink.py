@@ -90,80 +90,6 @@ _METRICS_SCHEMA = {
 }
 
 
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        b = n & 0x7F
-        n >>= 7
-        if n:
-            out.append(b | 0x80)
-        else:
-            out.append(b)
-            return bytes(out)
-
-
-def _timestamp_field(ns: int) -> bytes:
-    """Field 1 (``google.protobuf.Timestamp timestamp``) of a foxglove message."""
-    sec, nsec = divmod(int(ns), 1_000_000_000)
-    body = (b"\x08" + _varint(sec) if sec else b"") + (b"\x10" + _varint(nsec) if nsec else b"")
-    return b"\x0a" + _varint(len(body)) + body
-
-
-# foxglove.Pose inside PoseInFrame, all seven doubles written explicitly (valid proto3 wire):
-# 0x1a 67 | 0x0a 27 [0x09 x 0x11 y 0x19 z] | 0x12 36 [0x09 qx 0x11 qy 0x19 qz 0x21 qw]
-_POSE_DTYPE = np.dtype(
-    [
-        ("t_pose", "u1"),
-        ("l_pose", "u1"),
-        ("t_pos", "u1"),
-        ("l_pos", "u1"),
-        ("tx", "u1"),
-        ("x", "<f8"),
-        ("ty", "u1"),
-        ("y", "<f8"),
-        ("tz", "u1"),
-        ("z", "<f8"),
-        ("t_ori", "u1"),
-        ("l_ori", "u1"),
-        ("tqx", "u1"),
-        ("qx", "<f8"),
-        ("tqy", "u1"),
-        ("qy", "<f8"),
-        ("tqz", "u1"),
-        ("qz", "<f8"),
-        ("tqw", "u1"),
-        ("qw", "<f8"),
-    ]
-)
-_POSE_BYTES = _POSE_DTYPE.itemsize  # 69
-
-
-def _pose_fields(x: np.ndarray, y: np.ndarray, heading: np.ndarray) -> bytes:
-    """Concatenated ``pose`` fields (69 bytes each) of planar poses."""
-    rec = np.zeros(x.size, dtype=_POSE_DTYPE)
-    for name, val in (
-        ("t_pose", 0x1A),
-        ("l_pose", 67),
-        ("t_pos", 0x0A),
-        ("l_pos", 27),
-        ("tx", 0x09),
-        ("ty", 0x11),
-        ("tz", 0x19),
-        ("t_ori", 0x12),
-        ("l_ori", 36),
-        ("tqx", 0x09),
-        ("tqy", 0x11),
-        ("tqz", 0x19),
-        ("tqw", 0x21),
-    ):
-        rec[name] = val
-    rec["x"] = x
-    rec["y"] = y
-    rec["qz"] = np.sin(0.5 * heading)
-    rec["qw"] = np.cos(0.5 * heading)
-    return rec.tobytes()
-
-
 class McapSink:
     """Writes ``path`` (an MCAP file) from the records of one run.
 
@@ -241,8 +167,6 @@ class McapSink:
         w.add_metadata("run", run)
         w.add_metadata("config", {"json": json.dumps(meta.config, sort_keys=True), "sha256": meta.config_hash})
         w.add_metadata("versions", dict(meta.versions))
-        # cached message parts
-        self._img_head: dict[tuple[str, int, int], bytes] = {}
 
     def _channel(self, topic: str, encoding: str, sid: int, metadata: dict[str, str] | None = None) -> int:
         assert self._writer is not None
@@ -262,45 +186,37 @@ class McapSink:
         meta = self._meta
         if self._writer is None or meta is None or len(block) == 0:
             return
-        ns = meta.step_ns(block.steps).tolist()
-        steps = block.steps.tolist()
-        est = _pose_fields(block.est_x, block.est_y, block.est_heading)
-        tru = _pose_fields(block.true_x, block.true_y, block.true_heading)
-        frame = b"\x12\x05world"
         c_est, c_tru = self._ch["/pose/estimate"], self._ch["/pose/truth"]
         c_vel, c_met = self._ch["/velocity"], self._ch["/metrics"]
-        v, w = block.v.tolist(), block.w.tolist()
-        err = block.error.tolist()
-        sc = block.scale_index.tolist()
-        scales = meta.scales
-        n = _POSE_BYTES
-        for i, t in enumerate(ns):
-            head = _timestamp_field(t) + frame
-            self._add(c_est, t, head + est[i * n : (i + 1) * n])
-            self._add(c_tru, t, head + tru[i * n : (i + 1) * n])
-            k = sc[i]
+        # one message object per channel, refilled per step (protobuf serialises the fields)
+        pose = PoseInFrame(frame_id="world")
+        pos, ori = pose.pose.position, pose.pose.orientation
+        dumps = json.JSONEncoder(allow_nan=False, separators=(",", ":")).encode
+        half = 0.5 * np.concatenate((block.est_heading, block.true_heading))
+        qz, qw = np.sin(half).tolist(), np.cos(half).tolist()
+        n = len(block)
+        cols = zip(meta.step_ns(block.steps).tolist(), block.steps.tolist(), block.est_x.tolist(),
+                   block.est_y.tolist(), block.true_x.tolist(), block.true_y.tolist(), block.v.tolist(),
+                   block.w.tolist(), block.error.tolist(), block.scale_index.tolist(), strict=True)
+        for i, (t, step, ex, ey, tx, ty, v, w, err, k) in enumerate(cols):
+            pose.timestamp.FromNanoseconds(t)
+            pos.x, pos.y, ori.z, ori.w = ex, ey, qz[i], qw[i]
+            self._add(c_est, t, pose.SerializeToString())
+            pos.x, pos.y, ori.z, ori.w = tx, ty, qz[n + i], qw[n + i]
+            self._add(c_tru, t, pose.SerializeToString())
+            metrics: dict[str, float | int] = {"step": step, "error_m": err}
             if k >= 0:
-                self._add(c_vel, t, (f'{{"step":{steps[i]},"v":{v[i]!r},"w":{w[i]!r}}}').encode())
-                self._add(
-                    c_met,
-                    t,
-                    (
-                        f'{{"step":{steps[i]},"error_m":{_num(err[i])},"scale_index":{k},"scale_m":{scales[k]!r}}}'
-                    ).encode(),
-                )
-            else:
-                self._add(c_met, t, f'{{"step":{steps[i]},"error_m":{_num(err[i])}}}'.encode())
+                self._add(c_vel, t, dumps({"step": step, "v": v, "w": w}).encode())
+                metrics.update(scale_index=k, scale_m=meta.scales[k])
+            self._add(c_met, t, dumps(metrics).encode())
 
     def _image(self, topic: str, ns: int, frame_id: str, arr: np.ndarray) -> None:
-        """One foxglove.RawImage 32FC1 message (``arr``: 2-D, C-contiguous float32)."""
+        """One foxglove.RawImage 32FC1 message (``arr``: 2-D float32)."""
         h, w = arr.shape
-        key = (frame_id, h, w)
-        tail = self._img_head.get(key)
-        if tail is None:
-            tail = RawImage(frame_id=frame_id, width=w, height=h, encoding="32FC1", step=4 * w).SerializeToString()
-            tail += b"\x32" + _varint(4 * w * h)  # field 6 (data), length-delimited
-            self._img_head[key] = tail
-        self._add(self._ch[topic], ns, b"".join((_timestamp_field(ns), tail, arr.data)))
+        msg = RawImage(frame_id=frame_id, width=w, height=h, encoding="32FC1", step=4 * w,
+                       data=np.ascontiguousarray(arr, dtype="<f4").tobytes())
+        msg.timestamp.FromNanoseconds(ns)
+        self._add(self._ch[topic], ns, msg.SerializeToString())
 
     def on_snapshot(self, step: int, tracker: Tracker) -> None:
         meta = self._meta
@@ -324,10 +240,6 @@ class McapSink:
         finally:
             if f is not None:
                 f.close()
-
-
-def _num(x: float) -> str:
-    return repr(x) if x == x and abs(x) != float("inf") else "null"
 
 
 def timestamp_ns(ts: Timestamp) -> int:
