@@ -106,7 +106,7 @@ def test_stages_run_tiny_and_write_their_files(tmp_path: Path) -> None:
 
 def test_same_seed_same_metrics(tmp_path: Path) -> None:
     a = run(cfg_of(*TINY, "report.figures=false"), tmp_path / "a")
-    b = run(cfg_of(*TINY, "report.figures=false"), tmp_path / "b")
+    run(cfg_of(*TINY, "report.figures=false"), tmp_path / "b")
     assert (tmp_path / "a" / "metrics.csv").read_bytes() == (tmp_path / "b" / "metrics.csv").read_bytes()
     assert len(a["score"]["metrics"]) == 2
     c = run(cfg_of(*TINY, "report.figures=false", "seed=1"), tmp_path / "c")
