@@ -11,6 +11,7 @@ defaults:
   - logs: full
   - _self_
   - experiment: null
+  - override hydra/job_logging: rich
 
 seed: 0
 stages: [generate, track, score]
