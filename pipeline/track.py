@@ -114,6 +114,7 @@ def track(cfg: Config, run_dir: Path, *, network: NetworkConf | None = None) -> 
     frame = pd.DataFrame(rows)
     write_csv_atomic(frame, run_dir / TRACK_INDEX)
     ok = frame[frame.status == "ok"]
-    log.info("track: %d runs (%d ok), %.0f steps/s on average", len(frame), len(ok),
+    log.info("track: %d runs (%d ok), %.0f steps/s on average (tracker set-up and logging included)",
+             len(frame), len(ok),
              ok.steps.sum() / max(ok.seconds.sum(), 1e-9))
     return {"index": frame, "network": net}

@@ -14,4 +14,4 @@ stages: [generate, track, score]
 logs:
   max_drives: 2
 report:
-  speed_ranges: [1, 2, 5, 10, 15, 20]
+  speed_ranges: [1, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20]
