@@ -63,7 +63,7 @@ def generate(cfg: Config, run_dir: Path) -> dict[str, Any]:
         if source == "city":
             entries += _city_drives(cfg, run_dir)
         elif source == "kitti":
-            root = Path(cfg.data.kitti_root)
+            root = Path(cfg.data.kitti_root).resolve()
             for seq in cfg.data.kitti_sequences:
                 f = root / "poses" / f"{seq:02d}.txt"
                 if not f.is_file():
@@ -71,7 +71,7 @@ def generate(cfg: Config, run_dir: Path) -> dict[str, Any]:
                     continue
                 entries.append(_save(load_kitti_drive(f), "kitti", run_dir, "kitti"))
         elif source == "paper":
-            root = Path(cfg.data.paper_drives_root)
+            root = Path(cfg.data.paper_drives_root).resolve()
             for city, n_paths in cfg.data.paper_paths.items():
                 files = [f for f in paper_city_files(root, city) if path_index(f) < n_paths]
                 if not files:

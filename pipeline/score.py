@@ -17,7 +17,15 @@ import pandas as pd
 
 from mcan.io import read_drive
 from mcan.metrics import evaluate, position_errors, segment_errors
-from pipeline.common import TRACK_INDEX, find_input, log, write_csv_atomic, write_json_atomic, write_text_atomic
+from pipeline.common import (
+    TRACK_INDEX,
+    StageError,
+    find_input,
+    log,
+    write_csv_atomic,
+    write_json_atomic,
+    write_text_atomic,
+)
 from pipeline.schema import Config
 
 __all__ = ["PAPER_TABLE1", "score"]
@@ -90,12 +98,26 @@ def score(cfg: Config, run_dir: Path) -> dict[str, Any]:
     figures = _figures(cfg, run_dir, metrics, pairs) if cfg.report.figures else []
     extra = (run_dir / "figures" / "speed_range.png", run_dir / "tune" / "ga_fitness.png")
     figures += [p for p in extra if p.is_file()]
-    write_text_atomic(run_dir / "report.md", _report(cfg, run_dir, summary, table1, figures))
+    skipped = _skipped(cfg, run_dir)
+    write_text_atomic(run_dir / "report.md", _report(cfg, run_dir, summary, table1, figures) + skipped)
     if table1 is not None:
         write_csv_atomic(table1, run_dir / "table1.csv")
-        write_text_atomic(run_dir / "table1.md", _table1_md(table1))
+        write_text_atomic(run_dir / "table1.md", _table1_md(table1) + skipped)
     log.info("score: %d drives scored, objective (%s mean paper ATE/m) = %.5f", len(metrics), cfg.objective, objective)
     return {"metrics": metrics, "summary": summary, "table1": table1, "objective": objective}
+
+
+def _skipped(cfg: Config, run_dir: Path) -> str:
+    """Markdown lines naming the data sets or sequences that were skipped (files absent)."""
+    try:
+        frame = pd.read_csv(find_input(cfg, run_dir, Path("data") / "skipped.csv"))
+    except (StageError, pd.errors.EmptyDataError):
+        return ""
+    if frame.empty:
+        return ""
+    lines = ["", "Skipped (files absent):", ""]
+    lines += [f"- {r.dataset} {r.item}: {r.reason}" for r in frame.itertuples()]
+    return "\n".join(lines) + "\n"
 
 
 def _table1(summary: pd.DataFrame) -> pd.DataFrame | None:
