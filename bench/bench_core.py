@@ -68,10 +68,12 @@ def sheet_update_us(n: int, *, full: bool, repeat: int = 2000) -> float:
             x = sheet_iterate_full(x, 0.3, 0.2, p)
         return (time.perf_counter() - t) / reps * 1e6
     sheet_iterate_local(x, bb, 0.3, 0.2, p.gamma, p.phi, k, k, work)
-    t = time.perf_counter()
-    for _ in range(repeat):
-        sheet_iterate_local(x, bb, 0.3, 0.2, p.gamma, p.phi, k, k, work)
-    return (time.perf_counter() - t) / repeat * 1e6
+
+    def block() -> None:
+        for _ in range(repeat):
+            sheet_iterate_local(x, bb, 0.3, 0.2, p.gamma, p.phi, k, k, work)
+
+    return best_of(block) / repeat * 1e6
 
 
 def ga_generation_s(*, numpy_reference: bool, population: int = 24, steps: int = 300) -> float:

@@ -238,7 +238,7 @@ def sheet_iterate_local(
     kern_r, kern_c:
         1-D excitation kernels for the row and column axes (odd length ``2E + 1``).
     work:
-        Scratch array of shape ``(4, n_rows, n_cols)``.
+        C-contiguous scratch array of shape ``(4, n_rows, n_cols)``.
 
     Returns
     -------
@@ -254,10 +254,13 @@ def sheet_iterate_local(
     fx = sx - kx
     r0, wr, fullr = _axis_window(bbox[0], bbox[1], nr, ky, er)
     c0, wc, fullc = _axis_window(bbox[2], bbox[3], nc, kx, ec)
-    xl = work[0, :wr, :wc]
-    cf = work[1, :wr, :wc]
-    tmp = work[2, :wr, :wc]
-    tot = work[3, :wr, :wc]
+    # four contiguous (wr, wc) scratch arrays, so the window's rows are adjacent in memory
+    flat = work.reshape(-1)
+    m = wr * wc
+    xl = flat[0:m].reshape((wr, wc))
+    cf = flat[m : 2 * m].reshape((wr, wc))
+    tmp = flat[2 * m : 3 * m].reshape((wr, wc))
+    tot = flat[3 * m : 4 * m].reshape((wr, wc))
     # gather X into the window
     for a in range(wr):
         ra = (r0 + a) % nr
