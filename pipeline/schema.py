@@ -14,7 +14,10 @@ from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf, open_dict
+from omegaconf.errors import MissingMandatoryValue
+
+from mcan.errors import ConfigError
 
 __all__ = ["Config", "register", "to_object"]
 
@@ -63,7 +66,7 @@ class CityConf:
     """Street network of the city-scale simulation."""
 
     name: str = "helsinki"
-    source: str = "helsinki"  # helsinki (embedded), a preset city, or a path to .osm/.osm.pbf/.graphml
+    source: str = MISSING  # helsinki (embedded), a preset city, or a path to .osm/.osm.pbf/.graphml
     center: list[float] | None = None  # [lat, lon] for a custom download
     radius_m: float = 5000.0
     allow_download: bool = True
@@ -221,7 +224,14 @@ def register() -> None:
 
 def to_object(cfg: DictConfig) -> Config:
     """Convert a composed config to the typed :class:`Config` (validating it once more)."""
-    plain = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=False)
+    cfg = cfg.copy()
+    if "hydra" in cfg:
+        with open_dict(cfg):
+            del cfg["hydra"]
+    try:
+        plain = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+    except MissingMandatoryValue as exc:
+        raise ConfigError(f"config value {exc.full_key} is required but not set (pass {exc.full_key}=...)") from exc
     assert isinstance(plain, dict)
     plain.pop("hydra", None)
     merged = OmegaConf.merge(OmegaConf.structured(Config), plain)

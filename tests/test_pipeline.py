@@ -176,3 +176,11 @@ def test_cluster_presets_compose_when_their_launcher_is_installed(preset: str, p
     pytest.importorskip(plugin, reason=f"the optional launcher for +cluster={preset} is not installed")
     cfg = cfg_of("experiment=optuna_sweep", f"+cluster={preset}", hydra=True)
     assert preset in cfg.hydra.launcher._target_.lower()
+
+
+def test_a_required_value_left_unset_is_named(tmp_path: Path) -> None:
+    from mcan.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"city\.source is required"):
+        run(cfg_of(*TINY, "city=local"), tmp_path)
+    assert not (tmp_path / "data").exists()
