@@ -18,27 +18,29 @@ from omegaconf import MISSING, DictConfig, OmegaConf, open_dict
 from omegaconf.errors import MissingMandatoryValue
 
 from mcan.errors import ConfigError
+from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET
 
 __all__ = ["Config", "register", "to_object"]
 
 
 @dataclass
 class ParamsConf:
-    """One network's parameters (see :class:`mcan.params.NetworkParams`)."""
+    """One network's parameters (see :class:`mcan.params.NetworkParams`); the defaults are
+    :data:`mcan.tracker.DEFAULT_SHEET`."""
 
-    activation_radius: int = 4
-    excitation_radius: int = 2
-    gamma: float = 0.5
-    phi: float = 2e-3
-    iterations: int = 2
+    activation_radius: int = DEFAULT_SHEET.activation_radius
+    excitation_radius: int = DEFAULT_SHEET.excitation_radius
+    gamma: float = DEFAULT_SHEET.gamma
+    phi: float = DEFAULT_SHEET.phi
+    iterations: int = DEFAULT_SHEET.iterations
 
 
 @dataclass
 class NetworkConf:
     """Parameters of the 2D sheets and of the head-direction ring."""
 
-    sheet: ParamsConf = field(default_factory=ParamsConf)
-    ring: ParamsConf = field(default_factory=lambda: ParamsConf(4, 3, 3.0, 5e-3, 2))
+    sheet: ParamsConf = field(default_factory=lambda: ParamsConf(**DEFAULT_SHEET.to_dict()))
+    ring: ParamsConf = field(default_factory=lambda: ParamsConf(**DEFAULT_RING.to_dict()))
     source: str = "default"  # where the parameters come from (file name or "tuned in this run")
 
 
