@@ -184,3 +184,14 @@ def test_a_required_value_left_unset_is_named(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"city\.source is required"):
         run(cfg_of(*TINY, "city=local"), tmp_path)
     assert not (tmp_path / "data").exists()
+
+
+def test_shipped_network_files_load_and_default_matches_the_library() -> None:
+    from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET
+    from pipeline.files import load_network_yaml
+
+    assert load_network_yaml(CONF / "network" / "default.yaml") == (DEFAULT_SHEET, DEFAULT_RING)
+    sheet, ring = load_network_yaml(CONF / "network" / "tuned.yaml")
+    header = (CONF / "network" / "tuned.yaml").read_text().splitlines()[:3]
+    assert any("Command:" in line for line in header)
+    assert sheet != DEFAULT_SHEET and ring != DEFAULT_RING
