@@ -72,7 +72,8 @@ def network_params(net: NetworkConf) -> tuple[NetworkParams, NetworkParams]:
 def network_conf(path: Path) -> NetworkConf:
     """A network parameter file (``conf/network/*.yaml`` format) as a :class:`NetworkConf`."""
     sheet, ring = load_network_yaml(path)
-    return NetworkConf(sheet=ParamsConf(**sheet.to_dict()), ring=ParamsConf(**ring.to_dict()), source=str(path))
+    return NetworkConf(sheet=ParamsConf(**sheet.to_dict()), ring=ParamsConf(**ring.to_dict()), source=str(path),
+                       file=str(path))
 
 
 def network_text(net: NetworkConf, header: str = "") -> str:

@@ -59,11 +59,11 @@ def run(cfg: DictConfig | Config, run_dir: str | Path) -> dict[str, Any]:
     unknown = [s for s in c.stages if s not in STAGES]
     if unknown:
         raise StageError(f"stages: unknown stage(s) {unknown}; choose from {list(STAGES)}")
+    network = network_conf(Path(c.network.file)) if c.network.file else c.network  # fail before writing
     run_dir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.structured(c), resolve=True))
     results: dict[str, Any] = {}
     timings: dict[str, float] = {}
-    network = c.network
     for stage in [s for s in STAGES if s in c.stages]:
         t0 = time.perf_counter()
         log.info("stage %s", stage)

@@ -42,6 +42,7 @@ class NetworkConf:
     sheet: ParamsConf = field(default_factory=lambda: ParamsConf(**DEFAULT_SHEET.to_dict()))
     ring: ParamsConf = field(default_factory=lambda: ParamsConf(**DEFAULT_RING.to_dict()))
     source: str = "default"  # where the parameters come from (file name or "tuned in this run")
+    file: str | None = None  # a parameter file (e.g. <run>/tune/tuned_network.yaml) that replaces sheet and ring
 
 
 @dataclass

@@ -195,3 +195,14 @@ def test_shipped_network_files_load_and_default_matches_the_library() -> None:
     header = (CONF / "network" / "tuned.yaml").read_text().splitlines()[:3]
     assert any("Command:" in line for line in header)
     assert sheet != DEFAULT_SHEET and ring != DEFAULT_RING
+
+
+def test_network_file_override(tmp_path: Path) -> None:
+    from mcan.params import NetworkParams
+    from pipeline.files import load_network_yaml, write_network_yaml
+
+    f = write_network_yaml(tmp_path / "p.yaml", NetworkParams(3, 2, 0.6, 1e-3, 2), NetworkParams(4, 3, 2.0, 5e-3, 2))
+    run(cfg_of(*TINY, f"network.file={f}", "stages=[generate,track]"), tmp_path / "r")
+    assert load_network_yaml(tmp_path / "r" / "params" / "network.yaml") == load_network_yaml(f)
+    with pytest.raises(Exception, match="cannot read network parameters"):
+        run(cfg_of(*TINY, f"network.file={tmp_path / 'missing.yaml'}"), tmp_path / "s")
