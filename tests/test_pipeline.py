@@ -204,5 +204,8 @@ def test_network_file_override(tmp_path: Path) -> None:
     f = write_network_yaml(tmp_path / "p.yaml", NetworkParams(3, 2, 0.6, 1e-3, 2), NetworkParams(4, 3, 2.0, 5e-3, 2))
     run(cfg_of(*TINY, f"network.file={f}", "stages=[generate,track]"), tmp_path / "r")
     assert load_network_yaml(tmp_path / "r" / "params" / "network.yaml") == load_network_yaml(f)
-    with pytest.raises(Exception, match="cannot read network parameters"):
+    from mcan.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="cannot read network parameters"):
         run(cfg_of(*TINY, f"network.file={tmp_path / 'missing.yaml'}"), tmp_path / "s")
+    assert not (tmp_path / "s").exists()
