@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from capture_sink import Capture
 from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
@@ -43,31 +44,6 @@ def tracker(drive: Drive) -> Tracker:
 
 def _reset(tr: Tracker, d: Drive) -> None:
     tr.reset(x0=d.x[0], y0=d.y[0], heading0=d.heading[0])
-
-
-class Capture:
-    """A sink that records the tracker's state at every snapshot (the reference)."""
-
-    def __init__(self, fail_at: int | None = None, exc: type[BaseException] = RuntimeError) -> None:
-        self.maps: dict[int, np.ndarray] = {}
-        self.rings: dict[int, np.ndarray] = {}
-        self.fail_at, self.exc = fail_at, exc
-        self.finished: tuple[Any, Any] | None = None
-
-    def on_start(self, meta: Any, drive: Any) -> None:
-        pass
-
-    def on_steps(self, block: Any) -> None:
-        pass
-
-    def on_snapshot(self, step: int, tracker: Tracker) -> None:
-        self.maps[step] = tracker.sheet_activity
-        self.rings[step] = tracker.ring_activity
-        if self.fail_at is not None and step >= self.fail_at:
-            raise self.exc(f"stop at step {step}")
-
-    def on_finish(self, result: Any, error: Any = None) -> None:
-        self.finished = (result, error)
 
 
 def _read(path: Path) -> tuple[dict[str, int], dict[str, list[tuple[int, Any]]], dict[str, dict[str, str]]]:

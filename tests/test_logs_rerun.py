@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from capture_sink import Capture
 
 from mcan.drive import Drive
 from mcan.tracker import Tracker, TrackerConfig
@@ -19,28 +20,6 @@ from pipeline.logs.rerun_sink import RERUN_VERSION, RerunSink, check_rerun_versi
 
 N_STEPS = 153
 K = 10
-
-
-class Capture:
-    def __init__(self, fail_at: int | None = None, exc: type[BaseException] = RuntimeError) -> None:
-        self.maps: dict[int, np.ndarray] = {}
-        self.rings: dict[int, np.ndarray] = {}
-        self.fail_at, self.exc = fail_at, exc
-
-    def on_start(self, meta: Any, drive: Any) -> None:
-        pass
-
-    def on_steps(self, block: Any) -> None:
-        pass
-
-    def on_snapshot(self, step: int, tracker: Tracker) -> None:
-        self.maps[step] = tracker.sheet_activity
-        self.rings[step] = tracker.ring_activity
-        if self.fail_at is not None and step >= self.fail_at:
-            raise self.exc(f"stop at step {step}")
-
-    def on_finish(self, result: Any, error: Any = None) -> None:
-        pass
 
 
 @pytest.fixture(scope="module")
