@@ -316,6 +316,29 @@ def speed_profile(
 
 
 @numba.njit(cache=True)
+def _nearest_segment(
+    px: FloatArray, py: FloatArray, x: float, y: float, j0: int, j1: int, best: float, bj: int, bt: float
+) -> tuple[float, int, float]:
+    """Closest point to ``(x, y)`` on segments ``j0 .. j1 - 1`` of a polyline, if closer than ``best``.
+
+    Returns the squared distance (m^2), the segment index and the position along it (0-1).
+    """
+    for jj in range(j0, j1):
+        sx = px[jj + 1] - px[jj]
+        sy = py[jj + 1] - py[jj]
+        t = ((x - px[jj]) * sx + (y - py[jj]) * sy) / (sx * sx + sy * sy)
+        t = min(max(t, 0.0), 1.0)
+        dx = px[jj] + t * sx - x
+        dy = py[jj] + t * sy - y
+        d2 = dx * dx + dy * dy
+        if d2 < best:
+            best = d2
+            bj = jj
+            bt = t
+    return best, bj, bt
+
+
+@numba.njit(cache=True)
 def _simulate(
     px: FloatArray,
     py: FloatArray,
@@ -365,40 +388,9 @@ def _simulate(
         ex_max = -1e300
         for _ in range(n_sub):
             # --- projection on the route (forward local search) ---
-            best = 1e300
-            bj = j
-            bt = 0.0
-            jend = min(j + window, n - 1)
-            for jj in range(j, jend):
-                sx = px[jj + 1] - px[jj]
-                sy = py[jj + 1] - py[jj]
-                l2 = sx * sx + sy * sy
-                t = ((x - px[jj]) * sx + (y - py[jj]) * sy) / l2
-                if t < 0.0:
-                    t = 0.0
-                elif t > 1.0:
-                    t = 1.0
-                dx = px[jj] + t * sx - x
-                dy = py[jj] + t * sy - y
-                d2 = dx * dx + dy * dy
-                if d2 < best:
-                    best = d2
-                    bj = jj
-                    bt = t
+            best, bj, bt = _nearest_segment(px, py, x, y, j, min(j + window, n - 1), 1e300, j, 0.0)
             if best > 64.0:  # lost the route (> 8 m): search 200 m ahead
-                jend = min(j + int(200.0 / ds), n - 1)
-                for jj in range(j, jend):
-                    sx = px[jj + 1] - px[jj]
-                    sy = py[jj + 1] - py[jj]
-                    t = ((x - px[jj]) * sx + (y - py[jj]) * sy) / (sx * sx + sy * sy)
-                    t = min(max(t, 0.0), 1.0)
-                    dx = px[jj] + t * sx - x
-                    dy = py[jj] + t * sy - y
-                    d2 = dx * dx + dy * dy
-                    if d2 < best:
-                        best = d2
-                        bj = jj
-                        bt = t
+                best, bj, bt = _nearest_segment(px, py, x, y, j, min(j + int(200.0 / ds), n - 1), best, bj, bt)
             j = bj
             s = (bj + bt) * ds
             cte = math.sqrt(best)
