@@ -129,9 +129,13 @@ class TrackerConfig:
 
     @property
     def max_sheet_shift(self) -> float:
-        """Largest shift (neurons/step) a sheet receives for speeds up to ``max_speed``."""
-        s = self.scales
-        return max([self.max_speed / s[-1], *[1.0] * (len(s) > 1)])
+        """Largest shift (neurons/step) a sheet receives for speeds up to ``max_speed``.
+
+        A sheet that is not the largest only moves while ``v <= s`` (at most 1 neuron/step);
+        the largest takes every faster step, up to ``max_speed / s_max``.
+        """
+        largest = self.max_speed / self.scales[-1]
+        return largest if len(self.scales) == 1 else max(largest, 1.0)
 
 
 @dataclass(frozen=True)
