@@ -209,3 +209,14 @@ def test_network_file_override(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="cannot read network parameters"):
         run(cfg_of(*TINY, f"network.file={tmp_path / 'missing.yaml'}"), tmp_path / "s")
     assert not (tmp_path / "s").exists()
+
+
+def test_reproduce_beats_the_paper_on_every_row(tmp_path: Path, paper_root: Path, kitti00: Path) -> None:
+    """The Table I protocol with the shipped tuned parameters, all available data (about 15 s)."""
+    res = run(cfg_of("experiment=reproduce", "logs=off", "report.speed_ranges=[]", "report.figures=false",
+                     "progress=false"), tmp_path)
+    t1 = res["score"]["table1"]
+    multi = t1[t1.model == "multi"]
+    assert {"Berlin", "Tokyo", "kitti"} <= set(multi.dataset)
+    assert (multi.ate_per_m_mean < multi.paper_mean).all(), multi.to_string()
+    assert (res["score"]["metrics"].status == "ok").all()
