@@ -290,7 +290,15 @@ class Tracker:
         else:
             self.sheet_gain = GainTable(np.zeros(1), np.zeros(1), False)
             self.ring_gain = GainTable(np.zeros(1), np.zeros(1), False)
+        # (displacement, command) tables handed to the compiled step; size 1 means no compensation
+        self._tables = tuple(
+            (g.displacement, g.command) if g.valid else (np.zeros(1), np.zeros(1))
+            for g in (self.ring_gain, self.sheet_gain)
+        )
         self._sheet_base = settled_bump(cfg.sheet, (n, n), iterations=cfg.settle_iterations)
+        self._sheet_base_bb = bbox_of(self._sheet_base)
+        self._sheet_base_dec = np.array([_decode_axis_window(self._sheet_base, self._sheet_base_bb, 1),
+                                         _decode_axis_window(self._sheet_base, self._sheet_base_bb, 0)])
         self._ring_base = settled_bump(cfg.ring, (1, cfg.ring_neurons), ring=True, iterations=cfg.settle_iterations)
         self._m = m
         self.reset(x0=x0, y0=y0, heading0=heading0)
@@ -308,9 +316,8 @@ class Tracker:
         self._ring = np.roll(self._ring_base, shift, axis=1)
         self._ring_bb = bbox_of(self._ring)
         self._sheets = np.stack([self._sheet_base] * self._m)
-        self._bbs = np.stack([bbox_of(self._sheet_base) for _ in range(self._m)])
-        self._dec = np.array([[_decode_axis_window(s, b, 1), _decode_axis_window(s, b, 0)]
-                              for s, b in zip(self._sheets, self._bbs, strict=True)])
+        self._bbs = np.tile(self._sheet_base_bb, (self._m, 1))
+        self._dec = np.tile(self._sheet_base_dec, (self._m, 1))
         self._dec0 = self._dec.copy()
         self._wraps = np.zeros((self._m, 2), dtype=np.int64)
         ring_pos = _decode_axis_window(self._ring, self._ring_bb, 1)
@@ -352,11 +359,9 @@ class Tracker:
             v, w, self._t,
             self._ring, self._ring_bb, self._ring_kr, self._ring_kc,
             cfg.ring.gamma, cfg.ring.phi, cfg.ring.iterations, self._ring_work,
-            self.ring_gain.displacement if self.ring_gain.valid else np.zeros(1),
-            self.ring_gain.command if self.ring_gain.valid else np.zeros(1),
+            *self._tables[0],
             self._sheets, self._bbs, self._kern, cfg.sheet.gamma, cfg.sheet.phi, cfg.sheet.iterations, self._work,
-            self.sheet_gain.displacement if self.sheet_gain.valid else np.zeros(1),
-            self.sheet_gain.command if self.sheet_gain.valid else np.zeros(1),
+            *self._tables[1],
             self._scales, self._dec, self._dec0, self._wraps, self._origin,
             out["x"][sl], out["y"][sl], out["h"][sl], out["scale"][sl], out["wraps"][sl],
         )

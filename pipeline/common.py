@@ -49,6 +49,12 @@ def find_input(cfg: Config, run_dir: Path, rel: Path) -> Path:
     raise StageError(f"{rel} not found in {run_dir}; run the stage that makes it first, or pass input=<run folder>")
 
 
+def read_index(cfg: Config, run_dir: Path) -> tuple[pd.DataFrame, Path]:
+    """The run's drive index (``data/index.csv``, here or in ``input``) and the folder its paths start from."""
+    path = find_input(cfg, run_dir, INDEX)
+    return pd.read_csv(path), path.parent.parent
+
+
 def write_csv_atomic(frame: pd.DataFrame, path: Path) -> Path:
     """Write a table as CSV atomically."""
     return write_text_atomic(path, frame.to_csv(index=False))

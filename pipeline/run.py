@@ -100,11 +100,11 @@ def main(cfg: DictConfig) -> float:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     res = run(cfg, run_dir)
     if "score" in res:
-        from pipeline.score import _table1_md, results_table
+        from pipeline.score import results_table, table1_markdown
 
         print("\n" + results_table(res["score"]["summary"]))
         if res["score"]["table1"] is not None:
-            print(_table1_md(res["score"]["table1"]))
+            print(table1_markdown(res["score"]["table1"]))
     print(f"run folder: {run_dir}")
     return float(res["objective"])
 

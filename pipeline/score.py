@@ -28,7 +28,7 @@ from pipeline.common import (
 )
 from pipeline.schema import Config
 
-__all__ = ["PAPER_TABLE1", "score"]
+__all__ = ["PAPER_TABLE1", "results_table", "score", "table1_markdown"]
 
 #: The paper's Table I: ATE/m mean and std per data set, (single-scale, multiscale).
 PAPER_TABLE1: dict[str, dict[str, tuple[float, float]]] = {
@@ -102,7 +102,7 @@ def score(cfg: Config, run_dir: Path) -> dict[str, Any]:
     write_text_atomic(run_dir / "report.md", _report(cfg, run_dir, summary, table1, figures) + skipped)
     if table1 is not None:
         write_csv_atomic(table1, run_dir / "table1.csv")
-        write_text_atomic(run_dir / "table1.md", _table1_md(table1) + skipped)
+        write_text_atomic(run_dir / "table1.md", table1_markdown(table1) + skipped)
     log.info("score: %d drives scored, objective (%s mean paper ATE/m) = %.5f", len(metrics), cfg.objective, objective)
     return {"metrics": metrics, "summary": summary, "table1": table1, "objective": objective}
 
@@ -132,7 +132,7 @@ def _table1(summary: pd.DataFrame) -> pd.DataFrame | None:
     return pd.DataFrame(rows) if rows else None
 
 
-def _table1_md(t: pd.DataFrame) -> str:
+def table1_markdown(t: pd.DataFrame) -> str:
     lines = ["# Table I: ATE per metre (paper metric: (RMSE_x + RMSE_y) / distance, no alignment)", "",
              "| data set | model | ours (mean ± std) | paths | paper (mean ± std) | ours / paper |",
              "|---|---|---|---|---|---|"]
@@ -158,7 +158,7 @@ def _report(cfg: Config, run_dir: Path, summary: pd.DataFrame, table1: pd.DataFr
     parts = [f"# MCAN run: {cfg.experiment_name}", "", f"Run folder: `{run_dir}`", "",
              "## Results (mean ± population std over the drives of each data set)", "", results_table(summary)]
     if table1 is not None:
-        parts += ["", _table1_md(table1).replace("# Table I", "## Table I")]
+        parts += ["", table1_markdown(table1).replace("# Table I", "## Table I")]
     if figures:
         parts += ["", "## Figures", ""] + [f"![{f.stem}]({f.relative_to(run_dir)})" for f in figures]
     return "\n".join(parts) + "\n"

@@ -18,7 +18,7 @@ from mcan.errors import NetworkCollapseError
 from mcan.io import read_drive
 from mcan.metrics import paper_ate_per_m
 from mcan.tracker import Tracker
-from pipeline.common import INDEX, find_input, log, tracker_configs, write_csv_atomic
+from pipeline.common import log, read_index, tracker_configs, write_csv_atomic
 from pipeline.schema import Config, NetworkConf
 
 __all__ = ["speed_range_study"]
@@ -28,8 +28,7 @@ def speed_range_study(
     cfg: Config, run_dir: Path, network: NetworkConf, *, dataset: str = "Berlin"
 ) -> pd.DataFrame | None:
     """Track ``dataset``'s drives with speeds ``U(0, r)`` for each ``r`` in ``report.speed_ranges``."""
-    index = pd.read_csv(find_input(cfg, run_dir, INDEX))
-    base = find_input(cfg, run_dir, INDEX).parent.parent
+    index, base = read_index(cfg, run_dir)
     rows_ds = index[index.dataset == dataset]
     if rows_ds.empty or not cfg.report.speed_ranges:
         return None

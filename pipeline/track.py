@@ -23,13 +23,12 @@ from mcan.errors import NetworkCollapseError
 from mcan.io import read_drive
 from mcan.tracker import Tracker, TrackResult
 from pipeline.common import (
-    INDEX,
     PARAMS,
     TRACK_INDEX,
-    find_input,
     log,
     network_text,
     progress,
+    read_index,
     safe_name,
     tracker_configs,
     write_csv_atomic,
@@ -56,8 +55,7 @@ def estimates_frame(res: TrackResult) -> pd.DataFrame:
 def track(cfg: Config, run_dir: Path, *, network: NetworkConf | None = None) -> dict[str, Any]:
     """Track every drive; returns ``{"index": DataFrame, "network": NetworkConf}``."""
     net = network or cfg.network
-    index = pd.read_csv(find_input(cfg, run_dir, INDEX))
-    data_root = find_input(cfg, run_dir, INDEX).parent.parent
+    index, data_root = read_index(cfg, run_dir)
     write_text_atomic(run_dir / PARAMS, network_text(net, f"network parameters used by this run (from {net.source})"))
     configs = tracker_configs(cfg, net)
     settings = None
