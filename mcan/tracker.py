@@ -298,7 +298,7 @@ def _cut_window(sheet: FloatArray, bb: NDArray[np.int64], out: NDArray[np.float3
     return bool(bb[1] <= win and bb[3] <= win)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _run_steps(
     v: FloatArray, w: FloatArray, t0: int,
     ring_x: FloatArray, ring_bb: NDArray[np.int64], ring_kr: FloatArray, ring_kc: FloatArray,

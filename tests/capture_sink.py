@@ -14,9 +14,10 @@ class Capture:
     """Records sheet and ring activity per snapshot step and the blocks; optionally raises at
     ``fail_at``.
 
-    The activity is not taken from the snapshots the sinks get: a copy of ``tracker`` (made
-    when the run starts, at the drive's start) is run to each snapshot step with
-    :meth:`Tracker.run` and its state read directly.
+    The activity is not taken from the snapshots the sinks get: a copy of ``tracker``, reset
+    to the drive's start when the run starts (the sinks start in their own thread, so the
+    tracker may already be moving), is run to each snapshot step with :meth:`Tracker.run`
+    and its state read directly.
     """
 
     def __init__(self, tracker: Tracker | None = None, fail_at: int | None = None,
@@ -34,6 +35,8 @@ class Capture:
     def on_start(self, meta: Any, drive: Any) -> None:
         self.meta, self._drive = meta, drive
         self._ref = copy.deepcopy(self._tracker)
+        if self._ref is not None:
+            self._ref.reset(x0=drive.x[0], y0=drive.y[0], heading0=drive.heading[0])
 
     def on_steps(self, block: Any) -> None:
         self.blocks.append(block)

@@ -26,6 +26,7 @@ from mcan.drive import Drive, wrap_angle
 from mcan.tracker import ActivityRecord, Tracker, TrackResult
 from pipeline.logs.records import Event, RunMeta, Sink, Snapshot, StepBlock, build_meta
 from pipeline.logs.settings import BLOCK_STEPS, FLUSH_SECONDS, LogSettings
+from pipeline.logs.writer import SinkThread, switch_interval
 
 __all__ = ["MCAP_NAME", "RRD_NAME", "signals_deferred", "take_snapshot", "track_with_logs", "window_size"]
 
@@ -75,23 +76,34 @@ def window_size(tracker: Tracker) -> int:
     return int(min(tracker.config.size, max(16, 2 * ext)))
 
 
+def _corner(s0: int, ln: int, n: int, window: int) -> int:
+    """First cell of the window along one axis for a support of ``ln`` cells from ``s0``: centred
+    on it and kept inside the sheet, or (a support across the edge) centred on it on the torus
+    (as the tracker's compiled loop cuts it)."""
+    if s0 + ln <= n:
+        return min(max(s0 - (window - ln) // 2, 0), n - window)
+    return (s0 - (window - ln) // 2) % n
+
+
 def take_snapshot(tracker: Tracker, step: int, origin: tuple[float, float], window: int) -> Snapshot:
-    """The exact activity of every network: per sheet a ``window x window`` cut that holds
-    all its non-zero cells (the whole sheet when the bump is wider or straddles an edge)."""
+    """The exact activity of every network: per sheet a ``window x window`` cut on the torus
+    that holds all its non-zero cells (the whole sheet when the bump is wider than the window)."""
     sheets: NDArray[np.float64] | None = getattr(tracker, "_sheets", None)
     boxes: NDArray[np.int64] | None = getattr(tracker, "_bbs", None)
     if sheets is None or boxes is None:  # no support boxes kept: find them
         sheets = tracker.sheet_activity
         boxes = np.array([_box(a) for a in sheets])
     n = sheets.shape[1]
+    span = np.arange(window)
     crops = []
     for k, (r0, nr, c0, nc) in enumerate(np.asarray(boxes).tolist()):  # plain ints: numpy is slow on 4 numbers
-        if r0 + nr > n or c0 + nc > n or nr > window or nc > window:
+        if nr > window or nc > window:
             crops.append((0, 0, sheets[k].astype(np.float32)))
-        else:
-            r = min(max(r0 - (window - nr) // 2, 0), n - window)
-            c = min(max(c0 - (window - nc) // 2, 0), n - window)
-            crops.append((r, c, sheets[k, r : r + window, c : c + window].astype(np.float32)))
+            continue
+        r, c = _corner(r0, nr, n, window), _corner(c0, nc, n, window)
+        cut = sheets[k, r : r + window, c : c + window] if r + window <= n and c + window <= n else \
+            sheets[k][np.ix_((r + span) % n, (c + span) % n)]
+        crops.append((r, c, cut.astype(np.float32)))
     ring = tracker.ring_activity.astype(np.float32)
     pose = tracker.pose
     return Snapshot(step, tuple(crops), ring, n, pose.x - origin[0], pose.y - origin[1], pose.heading)
@@ -101,26 +113,21 @@ def recorded_snapshots(rec: ActivityRecord, poses: TrackResult, first_step: int,
                        size: int) -> list[Snapshot]:
     """The :class:`Snapshot` s of ``rec``, the same as :func:`take_snapshot` gives from the state.
 
-    ``poses`` holds the estimates from step ``first_step`` on (index 0 = that step). A window
-    that lies inside the sheet is the crop; a sheet whose bump crosses its edge (the window
-    was cut with wraparound) or outgrew the window is given whole, as :func:`take_snapshot` does.
+    ``poses`` holds the estimates from step ``first_step`` on (index 0 = that step). Each sheet
+    gets its window (cut on the torus: it may run across the sheet's edges); a sheet whose bump
+    outgrew the window is given whole.
     """
     out = []
     window = rec.windows.shape[2]
-    span = np.arange(window)
     for i, (step, boxes, corners) in enumerate(zip(rec.steps.tolist(), rec.boxes.tolist(), rec.corners.tolist(),
                                                    strict=True)):
         whole = rec.whole.get(i)
         crops = []
-        for k, ((r0, nr, c0, nc), (r, c)) in enumerate(zip(boxes, corners, strict=True)):
-            if r0 + nr <= size and c0 + nc <= size and nr <= window and nc <= window:
+        for k, ((_, nr, _, nc), (r, c)) in enumerate(zip(boxes, corners, strict=True)):
+            if (nr <= window and nc <= window) or whole is None:
                 crops.append((r, c, rec.windows[i, k]))
-            elif whole is not None:
+            else:
                 crops.append((0, 0, whole[k]))
-            else:  # the window holds every active cell: put it back on the torus
-                full = np.zeros((size, size), np.float32)
-                full[np.ix_((r + span) % size, (c + span) % size)] = rec.windows[i, k]
-                crops.append((0, 0, full))
         j = step - first_step
         out.append(Snapshot(step, tuple(crops), rec.ring[i], size, float(poses.x[j]) - origin[0],
                             float(poses.y[j]) - origin[1], float(poses.heading[j])))
@@ -142,7 +149,11 @@ def _box(a: NDArray[np.float64]) -> tuple[int, int, int, int]:
 
 
 class _Stream:
-    """Poses of the run so far, and which of them the sinks have received."""
+    """Poses of the run so far, and which of them the sinks have received.
+
+    :attr:`stop_at` (a step) cuts the run short there: a sink failed at that step's snapshot,
+    so the result and the blocks end with it although the tracker went further.
+    """
 
     def __init__(self, tracker: Tracker, drive: Drive, meta: RunMeta) -> None:
         p = tracker.pose
@@ -155,6 +166,7 @@ class _Stream:
         self.sent_pieces, self.sent_poses = 0, 0
         self.prev_scale, self.prev_wraps = -1, np.zeros((n_scales, 2), np.int32)
         self.n_scales = n_scales
+        self.stop_at: int | None = None
         self.last_send = time.perf_counter()
 
     @property
@@ -169,8 +181,9 @@ class _Stream:
         self.wraps.append(r.wraps)
 
     def result(self) -> TrackResult:
-        return TrackResult(x=np.concatenate(self.x), y=np.concatenate(self.y), heading=np.concatenate(self.h),
-                           scale_index=np.concatenate(self.scale), wraps=np.concatenate(self.wraps))
+        r = TrackResult(x=np.concatenate(self.x), y=np.concatenate(self.y), heading=np.concatenate(self.h),
+                        scale_index=np.concatenate(self.scale), wraps=np.concatenate(self.wraps))
+        return r if self.stop_at is None else _head(r, self.stop_at)
 
     def due(self, seconds: float = FLUSH_SECONDS) -> bool:
         """Whether :data:`BLOCK_STEPS` poses wait, or ``seconds`` of wall time passed since the last block."""
@@ -184,8 +197,15 @@ class _Stream:
         x, y, h = (np.concatenate(a[p:]) for a in (self.x, self.y, self.h))
         sc = np.concatenate(self.scale[p:]) if len(self.scale) > p else np.zeros(0, np.int8)
         wr = np.concatenate(self.wraps[p:])
+        if self.stop_at is not None:  # nothing after the step the run was cut at
+            keep = max(0, self.stop_at + 1 - lo)
+            first = 1 if lo == 0 else 0
+            x, y, h, sc, wr = x[:keep], y[:keep], h[:keep], sc[: max(0, keep - first)], wr[: max(0, keep - first)]
+        self.sent_pieces = len(self.x)
+        if x.size == 0 and not self.snaps:
+            return None
         block = self._block(x, y, h, sc, wr, lo)
-        self.sent_pieces, self.sent_poses = len(self.x), lo + x.size
+        self.sent_poses = lo + x.size
         self.last_send = time.perf_counter()
         return block
 
@@ -259,6 +279,10 @@ def track_with_logs(
 ) -> TrackResult:
     """Track ``drive`` from the tracker's current state and log the run as it goes.
 
+    The sinks write in a thread of their own (:class:`~pipeline.logs.writer.SinkThread`)
+    while the tracker tracks the next block; ``on_snapshot`` is called in the caller's
+    thread, at the latest before the block that holds the snapshot is handed over.
+
     Parameters
     ----------
     tracker:
@@ -286,113 +310,149 @@ def track_with_logs(
     BaseException
         Whatever ended the run (``NetworkCollapseError``, ``KeyboardInterrupt`` and its
         subclasses, an error of a sink, ...), after every sink has written what was tracked
-        and closed its file.
+        and closed its file. A sink's error at a snapshot ends the run at that step; an error
+        while a block is written ends it at the next block.
     """
     settings = settings or LogSettings()
     if not settings.enabled and sinks is None:
         return tracker.run(drive.v, drive.w)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    window = window_size(tracker)
-    meta = build_meta(tracker, drive, settings, {"snapshot_window": window, **(run_meta or {})}, out)
-    stream = _Stream(tracker, drive, meta)
-    active: list[Sink] = []
-    result: TrackResult | None = None
-    error: BaseException | None = None
+    run = _LoggedRun(tracker, drive, out, settings, run_meta or {})
+    writer = SinkThread(sinks if sinks is not None else _make_sinks(out, settings))
+    try:
+        with switch_interval():
+            return run.track(writer)
+    finally:
+        _close(writer, run)
 
-    def deliver() -> None:
-        block = stream.next_block()
-        if block is not None:
-            with signals_deferred():
-                for sink in active:
-                    sink.on_steps(block)
 
-    def snapshot(snap: Snapshot) -> None:
-        stream.snaps.append(snap)
-        for sink in active:
-            sink.on_snapshot(snap, tracker)
+class _LoggedRun:
+    """One logged run: tracks in blocks, collects snapshots and hands both to the writer."""
 
-    recorded = settings.snapshots and isinstance(tracker, Tracker)
-    k, n = settings.snapshot_every, tracker.config.size
+    def __init__(self, tracker: Tracker, drive: Drive, out: Path, settings: LogSettings,
+                 run_meta: Mapping[str, Any]) -> None:
+        self.tracker, self.drive, self.settings = tracker, drive, settings
+        self.window = window_size(tracker)
+        self.meta = build_meta(tracker, drive, settings, {"snapshot_window": self.window, **run_meta}, out)
+        self.stream = _Stream(tracker, drive, self.meta)
+        self.recorded = settings.snapshots and isinstance(tracker, Tracker)
+        self.pending: list[Snapshot] = []  # taken, not yet shown to the sinks' on_snapshot
+        self.result: TrackResult | None = None
+        self.error: BaseException | None = None
+        self.writer: SinkThread | None = None
 
-    def now(step: int) -> Snapshot:
+    def track(self, writer: SinkThread) -> TrackResult:
+        """The whole drive; on any exception, records what was tracked and re-raises."""
+        self.writer = writer
+        meta, drive, settings, stream = self.meta, self.drive, self.settings, self.stream
+        try:
+            writer.start_sinks(lambda sink: sink.on_start(meta, drive))  # while the first block is tracked
+            if settings.snapshots:
+                self.pending.append(self._now(0))
+            lo, total, rate = 0, drive.n_steps, 0.0
+            by_rate = self.recorded or not settings.snapshots  # else one snapshot interval per call
+            while lo < total:
+                size = _segment_length(settings, rate, self.recorded)
+                if by_rate:  # fill the block up to BLOCK_STEPS poses not yet handed over
+                    size = max(1, min(size, BLOCK_STEPS - (stream.n_poses - stream.sent_poses)))
+                hi = min(lo + size, total)
+                t0 = time.perf_counter()
+                self._block(lo, hi)
+                rate = (hi - lo) / max(time.perf_counter() - t0, 1e-9)
+                lo = hi
+                writer.check()
+                if stream.due(FLUSH_SECONDS / 2 if by_rate else FLUSH_SECONDS):
+                    self.deliver()
+                elif writer.idle:
+                    self._show()
+            self.deliver()
+            self.result = stream.result()
+            return self.result
+        except BaseException as exc:
+            self.error = exc
+            self.result = stream.result()
+            raise
+
+    def _now(self, step: int) -> Snapshot:
+        tracker = self.tracker
         if not isinstance(tracker, Tracker):
-            return take_snapshot(tracker, step, meta.origin, window)
+            return take_snapshot(tracker, step, self.meta.origin, self.window)
         p = tracker.pose
         pose = TrackResult(np.array([p.x]), np.array([p.y]), np.array([p.heading]), np.zeros(0, np.int8),
                            np.zeros((0, len(tracker.config.scales), 2), np.int32))
-        return recorded_snapshots(tracker.record_activity(window), pose, step, meta.origin, n)[0]
+        return recorded_snapshots(tracker.record_activity(self.window), pose, step, self.meta.origin,
+                                  tracker.config.size)[0]
 
-    def run_block(lo: int, hi: int) -> None:
-        """Track steps ``lo`` to ``hi`` and hand their snapshots to the sinks; a sink's error at
-        a snapshot ends the run there."""
-        if not recorded:
-            stream.add(tracker.run(drive.v[lo:hi], drive.w[lo:hi]))
-            if settings.snapshots:
-                snapshot(now(hi))
+    def _block(self, lo: int, hi: int) -> None:
+        """Track steps ``lo`` to ``hi``; their snapshots join :attr:`pending`."""
+        tracker, drive, k = self.tracker, self.drive, self.settings.snapshot_every
+        if not self.recorded:
+            self.stream.add(tracker.run(drive.v[lo:hi], drive.w[lo:hi]))
+            if self.settings.snapshots:
+                self.pending.append(self._now(hi))
             return
         assert isinstance(tracker, Tracker)
-        rec = tracker.run_recorded(drive.v[lo:hi], drive.w[lo:hi], every=k, window=window)
-        snaps = recorded_snapshots(rec.activity, rec.result, lo, meta.origin, n)
+        rec = tracker.run_recorded(drive.v[lo:hi], drive.w[lo:hi], every=k, window=self.window)
+        self.pending += recorded_snapshots(rec.activity, rec.result, lo, self.meta.origin, tracker.config.size)
         if rec.error is None and hi == drive.n_steps and hi % k:
-            snaps.append(now(hi))  # the last pose, as every run's last snapshot
-        for snap in snaps:
-            try:
-                snapshot(snap)
-            except BaseException:
-                stream.add(_head(rec.result, snap.step - lo))
-                raise
-        stream.add(rec.result)
+            self.pending.append(self._now(hi))  # the last pose, as every run's last snapshot
+        self.stream.add(rec.result)
         if rec.error is not None:
             raise rec.error
 
-    try:
-        with signals_deferred():
-            for sink in sinks if sinks is not None else _make_sinks(out, settings):
-                active.append(sink)
-                sink.on_start(meta, drive)
-        if settings.snapshots:
-            snapshot(now(0))
-        lo, total, rate = 0, drive.n_steps, 0.0
-        by_rate = recorded or not settings.snapshots  # else one snapshot interval per call
-        while lo < total:
-            size = _segment_length(settings, rate, recorded)
-            if by_rate:  # fill the block up to BLOCK_STEPS poses not yet handed over
-                size = max(1, min(size, BLOCK_STEPS - (stream.n_poses - stream.sent_poses)))
-            hi = min(lo + size, total)
-            t0 = time.perf_counter()
-            run_block(lo, hi)
-            rate = (hi - lo) / max(time.perf_counter() - t0, 1e-9)
-            lo = hi
-            if stream.due(FLUSH_SECONDS / 2 if by_rate else FLUSH_SECONDS):
-                deliver()
-        deliver()
-        result = stream.result()
-        return result
-    except BaseException as exc:
-        error = exc
-        result = stream.result()
-        raise
-    finally:
-        _close(active, deliver if error is not None else None, result, error)
+    def _show(self) -> None:
+        """Call every started sink's ``on_snapshot`` on the pending snapshots (the sinks have
+        started: the writer is idle); a sink's error cuts the run at that snapshot's step."""
+        writer, stream = self.writer, self.stream
+        assert writer is not None
+        writer.wait()
+        writer.check()
+        snaps, self.pending = self.pending, []
+        for snap in snaps:
+            if stream.stop_at is not None and snap.step > stream.stop_at:
+                break
+            try:
+                for sink in writer.started:
+                    sink.on_snapshot(snap, self.tracker)
+            except BaseException:
+                stream.stop_at = snap.step
+                stream.snaps.append(snap)
+                raise
+            stream.snaps.append(snap)
+
+    def deliver(self) -> None:
+        """Hand the poses and snapshots not yet handed over to the writer, as one block."""
+        writer = self.writer
+        assert writer is not None
+        with signals_deferred():  # a Ctrl-C while waiting for the writer lands after the hand-over
+            self._show()
+            block = self.stream.next_block()
+            if block is not None:
+                writer.each(lambda sink: sink.on_steps(block))
 
 
-def _close(active: list[Sink], deliver: Any, result: TrackResult | None, error: BaseException | None) -> None:
-    """Hand over what is left (after an error) and finish every sink; report close errors."""
-    close_errors: list[BaseException] = []
-    if deliver is not None:
+def _close(writer: SinkThread, run: _LoggedRun) -> None:
+    """Hand over what is left (after an error), let the writer finish and finish every started
+    sink; a sink's late error fails the run, other problems while closing are reported."""
+    error, problems = run.error, []
+    if error is not None:
         try:
-            deliver()
+            run.deliver()
         except BaseException as exc:
-            close_errors.append(exc)
-    for sink in active:
+            problems.append(exc)
+    with signals_deferred():
+        writer.stop()
+    late = writer.error if writer.error is not None and writer.error is not error else None
+    if late is not None and late not in problems:
+        problems.insert(0, late)
+    for sink in writer.started:
         try:
             with signals_deferred():
-                sink.on_finish(result, error)
+                sink.on_finish(run.result, error if error is not None else late)
         except BaseException as exc:  # keep closing the others; report below
-            close_errors.append(exc)
-    if close_errors and error is None:
-        raise close_errors[0]
-    if close_errors:  # the run's own error propagates; say what else went wrong
-        print(f"logs: {len(close_errors)} problem(s) while closing after {error!r}: {close_errors[0]!r}",
-              file=sys.stderr)
+            problems.append(exc)
+    if problems and error is None:
+        raise problems[0]
+    if problems:  # the run's own error propagates; say what else went wrong
+        print(f"logs: {len(problems)} problem(s) while closing after {error!r}: {problems[0]!r}", file=sys.stderr)
