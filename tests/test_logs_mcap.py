@@ -21,7 +21,8 @@ from mcan.errors import ConfigError, NetworkCollapseError
 from mcan.tracker import RecordedRun, Tracker, TrackerConfig
 from pipeline.logs import LogSettings, Snapshot, config_hash, take_snapshot, track_with_logs
 from pipeline.logs.driver import window_size
-from pipeline.logs.mcap_sink import JSON_SCHEMAS, McapSink, decode_step_block
+from pipeline.logs.mcap_sink import JSON_SCHEMAS, McapSink, decode_activity_block, decode_step_block
+from pipeline.logs.records import place, wraps_edge
 
 N_STEPS = 237
 K = 10
@@ -70,6 +71,11 @@ def steps_of(msgs: dict[str, list[tuple[int, Any]]], n_scales: int = 4) -> dict[
     """Every per-step record, concatenated from the ``/steps`` blocks."""
     blocks = [decode_step_block(b, n_scales) for _, b in msgs["/steps"]]
     return {k: np.concatenate([b[k] for b in blocks]) for k in blocks[0]}
+
+
+def activity_of(msgs: dict[str, list[tuple[int, Any]]]) -> list[tuple[int, list[Any], np.ndarray]]:
+    """Every activity snapshot ``(step, [(row0, col0, window), ...], ring)`` of ``/activity/values``."""
+    return [snap for _, blk in msgs["/activity/values"] for snap in decode_activity_block(blk)]
 
 
 def _run(tr: Tracker, d: Drive, out: Path, settings: LogSettings, capture: Capture | None = None) -> Any:
@@ -124,15 +130,15 @@ def test_full_run_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, com
     assert np.all(np.abs(dh) <= math.pi)
 
     # exact activity of every snapshot, in blocks
-    snaps = [s for _, blk in msgs["/activity/values"] for s in blk.snapshots]
-    assert [s.step for s in snaps] == snap_steps
-    for s in snaps[::5] + snaps[-1:]:
-        for k, c in enumerate(s.sheets):
-            full = np.zeros((32, 32), np.float32)
-            full[c.row0 : c.row0 + c.rows, c.col0 : c.col0 + c.cols] = np.frombuffer(c.data, "<f4").reshape(c.rows,
-                                                                                                            c.cols)
-            np.testing.assert_array_equal(full, cap.maps[s.step][k].astype(np.float32))
-        np.testing.assert_array_equal(np.frombuffer(s.ring, "<f4"), cap.rings[s.step].astype(np.float32))
+    snaps = activity_of(msgs)
+    assert [step for step, _, _ in snaps] == snap_steps
+    crossing = [s for s in snaps if any(wraps_edge(c, 32) for c in s[1])]  # a bump across an edge
+    win = int(meta["run"]["snapshot_window"])
+    assert crossing and all(c[2].shape == (win, win) for s in crossing for c in s[1])  # small windows
+    for step, crops, ring in snaps[::5] + snaps[-1:] + crossing[:5]:
+        for k, crop in enumerate(crops):
+            np.testing.assert_array_equal(place(crop, 32), cap.maps[step][k].astype(np.float32))
+        np.testing.assert_array_equal(ring, cap.rings[step].astype(np.float32))
     assert any(np.any(a[3] != cap.maps[0][3]) for a in cap.maps.values())  # the coarse sheet moved
 
     # images: bright bump (peak = 255), north edge in row 0, scale logged beside
@@ -143,6 +149,10 @@ def test_full_run_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, com
     want = cap.maps[step][1][::-1]  # row 0 of the image = the sheet's last (northernmost) row
     np.testing.assert_array_equal(pix, np.rint(want.astype(np.float32) * np.float32(255.0 / peak["peak"][1])))
     assert pix.max() == 255 and peak["step"] == step
+    for k in range(4):  # every image, those of bumps across an edge included
+        for (_, im), (_, pk), step in zip(msgs[f"/activity/scale{k}"], msgs["/activity/peak"], ticks, strict=True):
+            want = cap.maps[step][k][::-1].astype(np.float32) * np.float32(255.0 / pk["peak"][k])
+            np.testing.assert_array_equal(np.frombuffer(im.data, np.uint8).reshape(32, 32), np.rint(want))
 
     # Foxglove conventions: frames, paths, map fixes, JSON schemas
     _, tf = msgs["/tf"][2]
@@ -159,6 +169,15 @@ def test_full_run_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, com
     _, ring = msgs["/hd_ring"][0]
     curve, reference = ring.entities[0].lines
     assert len(curve.points) == len(reference.points) == 361
+    t_ring, ring = msgs["/hd_ring"][1]
+    ent = ring.entities[0]
+    curve, reference = ent.lines
+    assert (ent.frame_id, ent.id, ent.timestamp.ToNanoseconds()) == ("map", "hd_ring", t_ring)
+    for line in (curve, reference):  # drawn around the estimate at that tick
+        assert line.pose.position.x == pytest.approx(res.x[ticks[1]] - ox, abs=1e-9)
+        assert line.pose.position.y == pytest.approx(res.y[ticks[1]] - oy, abs=1e-9)
+        assert line.pose.orientation.w == 1.0 and line.type == line.LINE_STRIP and line.scale_invariant
+    assert (curve.thickness, reference.thickness) == (3.0, 1.0) and reference.color.a == pytest.approx(0.8)
     with (tmp_path / "run.mcap").open("rb") as f:
         s = make_reader(f).get_summary()
         assert s is not None
@@ -205,8 +224,7 @@ def test_interrupted_run_leaves_readable_file(
     counts, msgs, meta, _ = read_mcap(tmp_path / "run.mcap")
     assert {t: len(m) for t, m in msgs.items()} == counts
     assert steps_of(msgs)["step"][-1] == 120
-    snaps = [s for _, blk in msgs["/activity/values"] for s in blk.snapshots]
-    assert [s.step for s in snaps] == list(range(0, 121, 10))
+    assert [step for step, _, _ in activity_of(msgs)] == list(range(0, 121, 10))
     status = meta["status"]
     assert status["status"] == ("interrupted" if exc is KeyboardInterrupt else "failed")
     assert status["error_type"] == exc.__name__ and status["steps_logged"] == "120"
@@ -233,8 +251,7 @@ def test_network_collapse_mid_run(
         _run(tracker, drive, tmp_path, LogSettings(snapshot_every=K))
     _, msgs, meta, _ = read_mcap(tmp_path / "run.mcap")
     assert steps_of(msgs)["step"][-1] == 95  # every step before the failed one
-    snaps = [s for _, blk in msgs["/activity/values"] for s in blk.snapshots]
-    assert [s.step for s in snaps] == list(range(0, 91, K))
+    assert [step for step, _, _ in activity_of(msgs)] == list(range(0, 91, K))
     assert meta["status"]["failed_step"] == "95" and meta["status"]["error_type"] == "NetworkCollapseError"
 
 
@@ -288,5 +305,7 @@ def test_snapshots_equal_the_old_cut(tracker: Tracker, drive: Drive, tmp_path: P
         for (r, c, a), (r_old, c_old, a_old) in zip(snap.crops, old.crops, strict=True):
             assert (r, c, a.shape, a.dtype) == (r_old, c_old, a_old.shape, a_old.dtype)
             np.testing.assert_array_equal(a, a_old)
-            edge += a.shape[0] == 32
-    assert edge > 0  # some bump crossed its sheet's edge (given whole)
+            edge += wraps_edge((r, c, a), 32)
+        for k in range(4):
+            np.testing.assert_array_equal(snap.full(k), tracker.sheet_activity[k].astype(np.float32))
+    assert edge > 0  # some bump crossed its sheet's edge (a window cut on the torus)

@@ -13,6 +13,7 @@ from capture_sink import Capture
 from mcan.drive import Drive
 from mcan.tracker import Tracker, TrackerConfig
 from pipeline.logs import LogSettings, track_with_logs
+from pipeline.logs.records import place
 
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
@@ -71,14 +72,13 @@ def static_value(reader: Any, entity: str, column: str) -> Any:
 
 
 def _full_map(t: Any, ent: str, row: int, n: int, dtype: Any) -> np.ndarray:
-    """Rebuild the N x N sheet from the logged window and its translation."""
+    """Rebuild the N x N sheet from the logged window and its translation (the window's
+    corner; a window across the sheet's edge wraps around the torus)."""
     buf = t.column(f"{ent}:DepthImage:buffer")[row].as_py()[0]
     fmt = t.column(f"{ent}:DepthImage:format")[row].as_py()[0]
     tx, ty, _ = t.column(f"{ent}:Transform3D:translation")[row].as_py()[0]
     crop = np.frombuffer(bytes(buf), dtype).reshape(fmt["height"], fmt["width"])
-    full = np.zeros((n, n), np.float64)
-    full[int(ty) : int(ty) + crop.shape[0], int(tx) : int(tx) + crop.shape[1]] = crop
-    return full
+    return place((int(ty), int(tx), crop.astype(np.float32)), n).astype(np.float64)
 
 
 @pytest.mark.parametrize("float16", [False, True])
@@ -95,13 +95,20 @@ def test_recording_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, fl
 
     steps = sorted(cap.maps)
     dtype = np.float16 if float16 else np.float32
+    edge = 0
     for k in range(4):
         ent = f"/activity/scale{k}/view/bump"
         t = table(store, ent)
         assert t.column("step").to_pylist() == steps
-        for row in (0, 7, len(steps) - 1):
+        fmts = t.column(f"{ent}:DepthImage:format").to_pylist()
+        corners = t.column(f"{ent}:Transform3D:translation").to_pylist()
+        crossing = [i for i, (f, c) in enumerate(zip(fmts, corners, strict=True))
+                    if c[0][0] + f[0]["width"] > 32 or c[0][1] + f[0]["height"] > 32]
+        edge += len(crossing)
+        for row in (0, 7, len(steps) - 1, *crossing[:3]):
             got = _full_map(t, ent, row, 32, dtype)
             np.testing.assert_array_equal(got, cap.maps[steps[row]][k].astype(dtype).astype(np.float64))
+    assert edge > 0  # some bump crossed its sheet's edge: drawn as its window, across the edge
     ring = table(store, "/activity/ring")
     buf = ring.column("/activity/ring:DepthImage:buffer")[4].as_py()[0]
     np.testing.assert_array_equal(np.frombuffer(bytes(buf), np.float32), cap.rings[steps[4]].astype(np.float32))

@@ -38,6 +38,7 @@ in progress.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import warnings
@@ -49,6 +50,7 @@ import numpy as np
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
+from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
@@ -60,9 +62,9 @@ from mcap.writer import CompressionType, Writer
 from mcan.drive import Drive
 from mcan.tracker import Tracker, TrackResult
 from pipeline.logs import pb
-from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status
+from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status, wraps_edge
 
-__all__ = ["FRAMES", "JSON_SCHEMAS", "TOPICS", "McapSink"]
+__all__ = ["FRAMES", "JSON_SCHEMAS", "TOPICS", "McapSink", "decode_activity_block", "decode_step_block"]
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 #: Topics of every level, the extra ones of ``full`` (``{k}`` = sheet) and the map fixes.
@@ -110,6 +112,17 @@ _POINTS = pb.field_number(LinePrimitive, "points")
 _ENTITIES = pb.field_number(SceneUpdate, "entities")
 _FRAME_ID = pb.field_number(RawImage, "frame_id")
 _DATA = pb.field_number(RawImage, "data")
+_ACT = {f.name: f.number for f in pb.ActivityBlock.DESCRIPTOR.fields}
+_LINE_POSE = pb.field_number(LinePrimitive, "pose")
+#: (colour RGBA, thickness px) of the ring's curve and of its reference circle.
+_RING_STYLE = (((1.0, 0.45, 0.1, 1.0), 3.0), ((0.7, 0.7, 0.7, 0.8), 1.0))
+
+
+def _line(color: tuple[float, float, float, float], width: float) -> bytes:
+    """The fixed fields of a ring line (``LINE_STRIP``, thickness, colour): its pose and points follow."""
+    line = LinePrimitive(type=LinePrimitive.LINE_STRIP, thickness=width, scale_invariant=True)
+    line.color.r, line.color.g, line.color.b, line.color.a = color
+    return line.SerializeToString()
 
 
 class McapSink:
@@ -137,7 +150,12 @@ class McapSink:
         self._path: list[np.ndarray] = []
         self._ring_radius = 1.0
         self._ring_trig: tuple[np.ndarray, np.ndarray] | None = None
-        self._ring_ref = b""
+        self._ring_lines: list[bytes] = []
+        self._ring_entity = SceneEntity(frame_id="map", id="hd_ring", frame_locked=False)
+        self._ring_pose = Pose()
+        self._ring_pose.orientation.w = 1.0
+        self._canvas: np.ndarray | None = None
+        self._image_fields: list[bytes] = []
         self._steps_written = 0
 
     # ----------------------------------------------------------------------------------------
@@ -296,19 +314,30 @@ class McapSink:
         img.timestamp.FromNanoseconds(ns)
         head = img.SerializeToString()  # + frame_id and data, encoded directly (one copy of the pixels less)
         peaks = snap.peaks
-        pix = np.zeros((n, n), np.uint8)
-        for k, (r0, c0, a) in enumerate(snap.crops):
-            peak = peaks[k]
-            rows, cols = slice(n - r0 - a.shape[0], n - r0), slice(c0, c0 + a.shape[1])
-            if peak > 0:
-                np.rint(a[::-1] * np.float32(255.0 / peak), out=pix[rows, cols], casting="unsafe")
-            frame = pb.field_bytes(_FRAME_ID, f"sheet{k}".encode())
-            self._add(f"/activity/scale{k}", ns, head + frame + pb.field_bytes(_DATA, pix.reshape(-1).data))
-            pix[rows, cols] = 0
+        pix = self._pixels(n)
+        for k, crop in enumerate(snap.crops):
+            r0, c0, a = crop
+            if wraps_edge(crop, n):  # image row n - 1 - r shows sheet row r (north up)
+                at: Any = np.ix_(n - 1 - (r0 + np.arange(a.shape[0])) % n, (c0 + np.arange(a.shape[1])) % n)
+            else:
+                at, a = (slice(n - r0 - a.shape[0], n - r0), slice(c0, c0 + a.shape[1])), a[::-1]
+            if peaks[k] > 0:
+                pix[at] = np.rint(a * np.float32(255.0 / peaks[k]))
+            self._add(f"/activity/scale{k}", ns, b"".join((head, self._image_fields[k], pix.data)))
+            pix[at] = 0
         ring_peak = float(snap.ring.max()) if snap.ring.size else 0.0
         self._add("/activity/peak", ns, json.dumps(
             {"step": snap.step, "peak": list(peaks), "ring_peak": ring_peak}).encode())
         self._add("/hd_ring", ns, self._ring_scene(snap, ns))
+
+    def _pixels(self, n: int) -> np.ndarray:
+        """The zero ``n x n`` mono8 canvas, and the constant fields of each sheet's image."""
+        if self._canvas is None or self._canvas.shape[0] != n:
+            self._canvas = np.zeros((n, n), np.uint8)
+            data_key = pb.varint(_DATA << 3 | 2) + pb.varint(n * n)  # the pixels follow
+            self._image_fields = [pb.field_bytes(_FRAME_ID, f"sheet{k}".encode()) + data_key
+                                  for k in range(len(self._meta.scales) if self._meta else 0)]
+        return self._canvas
 
     def _ring_scene(self, snap: Snapshot, ns: int) -> bytes:
         """SceneUpdate: the ring's polar curve and its reference circle around the estimate."""
@@ -319,20 +348,18 @@ class McapSink:
             theta = np.arange(n + 1) * (2.0 * math.pi / n)
             self._ring_trig = (np.cos(theta), np.sin(theta))
             ref = np.column_stack((r0 * self._ring_trig[0], r0 * self._ring_trig[1], np.zeros(n + 1)))
-            self._ring_ref = pb.points_blob(_POINTS, ref)  # the same circle every time
+            self._ring_lines = [_line(color, width) for color, width in _RING_STYLE]
+            self._ring_lines[1] += pb.points_blob(_POINTS, ref)  # the same circle every time
         cos, sin = self._ring_trig
         amax = float(a.max()) or 1.0
         rad = r0 * (1.0 + 0.5 * np.append(a, a[:1]) / amax)
         curve = pb.points_blob(_POINTS, np.column_stack((rad * cos, rad * sin, np.zeros(n + 1))))
-        ent = SceneEntity(frame_id="map", id="hd_ring", frame_locked=False)
-        ent.timestamp.FromNanoseconds(ns)
-        body = ent.SerializeToString()
-        for points, color, width in ((curve, (1.0, 0.45, 0.1, 1.0), 3.0), (self._ring_ref, (0.7, 0.7, 0.7, 0.8), 1.0)):
-            line = LinePrimitive(type=LinePrimitive.LINE_STRIP, thickness=width, scale_invariant=True)
-            line.pose.position.x, line.pose.position.y = snap.est_x, snap.est_y
-            line.pose.orientation.w = 1.0
-            line.color.r, line.color.g, line.color.b, line.color.a = color
-            body += pb.field_bytes(_LINES, line.SerializeToString() + points)
+        self._ring_entity.timestamp.FromNanoseconds(ns)
+        self._ring_pose.position.x, self._ring_pose.position.y = snap.est_x, snap.est_y
+        pose = pb.field_bytes(_LINE_POSE, self._ring_pose.SerializeToString())
+        body = self._ring_entity.SerializeToString()
+        body += pb.field_bytes(_LINES, self._ring_lines[0] + pose + curve)
+        body += pb.field_bytes(_LINES, self._ring_lines[1] + pose)
         return pb.field_bytes(_ENTITIES, body)
 
     # ----------------------------------------------------------------------------------------
@@ -351,18 +378,18 @@ class McapSink:
 
 
 def _activity(snaps: tuple[Snapshot, ...]) -> bytes:
-    """``mcan.ActivityBlock`` wire bytes: every snapshot of a block, exact float32 (encoded
-    directly; the tests decode it with the message class of :mod:`pipeline.logs.pb`)."""
-    fb, vi = pb.field_bytes, pb.varint
-    parts = []
-    for snap in snaps:
-        body = [b"\x08" + vi(snap.step)]  # step = 1 (varint)
-        for r0, c0, a in snap.crops:
-            crop = (b"\x08" + vi(r0) + b"\x10" + vi(c0) + b"\x18" + vi(a.shape[0]) + b"\x20" + vi(a.shape[1])
-                    + fb(6, a.tobytes()))  # float32 already (Snapshot)
-            body.append(fb(2, crop))
-        body.append(fb(3, snap.ring.tobytes()))
-        parts.append(fb(1, b"".join(body)))
+    """``mcan.ActivityBlock`` wire bytes: every snapshot of a block, exact float32, as packed
+    arrays (:func:`decode_activity_block` unpacks it)."""
+    crops = [c for snap in snaps for c in snap.crops]
+    values = {"step": np.array([snap.step for snap in snaps], np.int64),
+              "row0": [c[0] for c in crops], "col0": [c[1] for c in crops],
+              "rows": [c[2].shape[0] for c in crops], "cols": [c[2].shape[1] for c in crops]}
+    head = pb.ActivityBlock(n_sheets=len(snaps[0].crops), ring_neurons=snaps[0].ring.size).SerializeToString()
+    parts = [head]
+    for name, typ in pb.ACTIVITY_FIELDS:
+        parts.append(pb.packed(_ACT[name], np.asarray(values[name]), pb.STEP_DTYPES[typ]))
+    parts.append(pb.field_bytes(_ACT["data"], b"".join([c[2].astype("<f4", copy=False).tobytes() for c in crops])))
+    parts.append(pb.field_bytes(_ACT["ring"], np.stack([snap.ring for snap in snaps]).astype("<f4").tobytes()))
     return b"".join(parts)
 
 
@@ -394,6 +421,24 @@ def _lonlat_transformer(crs: str | None) -> Any:
     except CRSError as exc:
         warnings.warn(f"logs: CRS {crs!r} not understood ({exc}); no /location topics", stacklevel=2)
         return None
+
+
+def decode_activity_block(msg: Message) -> list[tuple[int, list[tuple[int, int, np.ndarray]], np.ndarray]]:
+    """A decoded ``mcan.ActivityBlock`` as ``(step, [(row0, col0, window), ...], ring)`` per
+    snapshot (one window per sheet: float32, rows = y, columns = x, cut on the torus:
+    :func:`pipeline.logs.records.place` puts it on the sheet)."""
+    m = int(msg.n_sheets)
+    data = np.frombuffer(msg.data, "<f4")
+    rings = np.frombuffer(msg.ring, "<f4").reshape(len(msg.step), -1)
+    boxes = zip(msg.row0, msg.col0, msg.rows, msg.cols, strict=True)
+    out, pos = [], 0
+    for i, step in enumerate(msg.step):
+        crops = []
+        for r0, c0, nr, nc in itertools.islice(boxes, m):
+            crops.append((int(r0), int(c0), data[pos : pos + nr * nc].reshape(nr, nc)))
+            pos += nr * nc
+        out.append((int(step), crops, rings[i]))
+    return out
 
 
 def decode_step_block(msg: Message, n_scales: int | None = None) -> dict[str, np.ndarray]:

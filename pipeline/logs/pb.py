@@ -15,11 +15,14 @@ decode them without any generated code):
     ``true_heading`` (rad, counter-clockwise from east), ``error_m``, ``heading_error_rad``,
     ``scale_index`` (-1 for the start pose), ``wraps`` (per pose, per sheet: x then y).
 ``mcan.ActivityBlock``
-    ``snapshots``: the ``mcan.ActivitySnapshot`` s of a block. A snapshot holds ``step`` and,
-    per sheet (``sheets``), a window that contains every non-zero cell (``row0``, ``col0``,
-    ``rows``, ``cols``, sheet coordinates: rows = y, columns = x; the activity is exactly zero
-    outside it) and ``data`` (row-major float32 of that window); ``ring`` (float32 per
-    neuron).
+    Every activity snapshot of a segment of the run, as parallel arrays: ``step`` (one entry
+    per snapshot); per snapshot and sheet (snapshot-major: ``i * n_sheets + k``) a window that
+    contains every non-zero cell, ``row0``, ``col0``, ``rows``, ``cols`` (sheet coordinates:
+    rows = y, columns = x; the activity is exactly zero outside it). A window is cut on the
+    torus: its cell ``(i, j)`` is the sheet's cell ``((row0 + i) mod N, (col0 + j) mod N)``, so
+    a bump across an edge keeps a small window. ``data``: the windows' float32 values in that
+    order, each row-major; ``ring``: ``ring_neurons`` float32 values per snapshot.
+    :func:`pipeline.logs.mcap_sink.decode_activity_block` unpacks it.
 """
 
 from __future__ import annotations
@@ -32,10 +35,10 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.message import Message
 
 __all__ = [
+    "ACTIVITY_FIELDS",
     "STEP_DTYPES",
     "STEP_FIELDS",
     "ActivityBlock",
-    "ActivitySnapshot",
     "StepBlockMsg",
     "field_bytes",
     "field_number",
@@ -62,7 +65,15 @@ STEP_FIELDS: tuple[tuple[str, int], ...] = (
     ("scale_index", _F.TYPE_SFIXED32),
     ("wraps", _F.TYPE_SFIXED32),
 )
-#: numpy dtype of each packed field of ``mcan.StepBlock``.
+#: Packed per-snapshot (``step``) and per-window fields of ``mcan.ActivityBlock``.
+ACTIVITY_FIELDS: tuple[tuple[str, int], ...] = (
+    ("step", _F.TYPE_SFIXED64),
+    ("row0", _F.TYPE_SFIXED32),
+    ("col0", _F.TYPE_SFIXED32),
+    ("rows", _F.TYPE_SFIXED32),
+    ("cols", _F.TYPE_SFIXED32),
+)
+#: numpy dtype of each packed field type (``mcan.StepBlock``, ``mcan.ActivityBlock``).
 STEP_DTYPES = {
     _F.TYPE_SFIXED64: "<i8",
     _F.TYPE_DOUBLE: "<f8",
@@ -70,7 +81,7 @@ STEP_DTYPES = {
 }
 
 
-def _build_messages() -> tuple[type[Message], type[Message], type[Message]]:
+def _build_messages() -> tuple[type[Message], type[Message]]:
     fdp = descriptor_pb2.FileDescriptorProto(name="mcan/logs.proto", package="mcan", syntax="proto3")
     blk = fdp.message_type.add(name="StepBlock")
     blk.field.add(name="frame_id", number=1, type=_F.TYPE_STRING, label=_F.LABEL_OPTIONAL)
@@ -78,26 +89,21 @@ def _build_messages() -> tuple[type[Message], type[Message], type[Message]]:
     for i, (name, typ) in enumerate(STEP_FIELDS):
         f = blk.field.add(name=name, number=10 + i, type=typ, label=_F.LABEL_REPEATED)
         f.options.packed = True
-    crop = fdp.message_type.add(name="SheetCrop")
-    for i, name in enumerate(("row0", "col0", "rows", "cols")):
-        crop.field.add(name=name, number=1 + i, type=_F.TYPE_INT32, label=_F.LABEL_OPTIONAL)
-    crop.field.add(name="data", number=6, type=_F.TYPE_BYTES, label=_F.LABEL_OPTIONAL)
-    snap = fdp.message_type.add(name="ActivitySnapshot")
-    snap.field.add(name="step", number=1, type=_F.TYPE_INT64, label=_F.LABEL_OPTIONAL)
-    snap.field.add(name="sheets", number=2, type=_F.TYPE_MESSAGE, label=_F.LABEL_REPEATED,
-                   type_name=".mcan.SheetCrop")
-    snap.field.add(name="ring", number=3, type=_F.TYPE_BYTES, label=_F.LABEL_OPTIONAL)
-    blk2 = fdp.message_type.add(name="ActivityBlock")
-    blk2.field.add(name="snapshots", number=1, type=_F.TYPE_MESSAGE, label=_F.LABEL_REPEATED,
-                   type_name=".mcan.ActivitySnapshot")
+    act = fdp.message_type.add(name="ActivityBlock")
+    act.field.add(name="n_sheets", number=1, type=_F.TYPE_INT32, label=_F.LABEL_OPTIONAL)
+    act.field.add(name="ring_neurons", number=2, type=_F.TYPE_INT32, label=_F.LABEL_OPTIONAL)
+    for i, (name, typ) in enumerate(ACTIVITY_FIELDS):
+        f = act.field.add(name=name, number=10 + i, type=typ, label=_F.LABEL_REPEATED)
+        f.options.packed = True
+    act.field.add(name="data", number=20, type=_F.TYPE_BYTES, label=_F.LABEL_OPTIONAL)
+    act.field.add(name="ring", number=21, type=_F.TYPE_BYTES, label=_F.LABEL_OPTIONAL)
     pool = descriptor_pool.DescriptorPool()
     pool.Add(fdp)
     get = message_factory.GetMessageClass
-    return tuple(get(pool.FindMessageTypeByName(f"mcan.{n}")) for n in (
-        "StepBlock", "ActivitySnapshot", "ActivityBlock"))
+    return get(pool.FindMessageTypeByName("mcan.StepBlock")), get(pool.FindMessageTypeByName("mcan.ActivityBlock"))
 
 
-StepBlockMsg, ActivitySnapshot, ActivityBlock = _build_messages()
+StepBlockMsg, ActivityBlock = _build_messages()
 
 
 def field_number(msg: type[Message] | Message, name: str) -> int:

@@ -31,6 +31,8 @@ __all__ = [
     "config_hash",
     "error_status",
     "package_versions",
+    "place",
+    "wraps_edge",
 ]
 
 #: Drive metadata keys that may give the Unix time of the drive's first pose (seconds).
@@ -101,10 +103,12 @@ class RunMeta:
 class Snapshot:
     """Activity of every network after ``step`` steps (exact float32 values).
 
-    ``crops[k]`` is ``(row0, col0, values)``: the bounding box of sheet ``k``'s non-zero cells
-    (rows = y, columns = x; the activity is exactly zero outside it) and its values.
-    :attr:`peaks` gives each sheet's largest value; ``ring`` is the ring activity per neuron.
-    ``est_x, est_y, est_heading`` is the estimated pose (local frame, rad).
+    ``crops[k]`` is ``(row0, col0, values)``: a window of sheet ``k`` that holds all its
+    non-zero cells (the activity is exactly zero outside it; rows = y, columns = x), cut on
+    the torus: ``values[i, j]`` is cell ``((row0 + i) % size, (col0 + j) % size)``, so a bump
+    across the sheet's edge keeps a small window. :attr:`peaks` gives each sheet's largest
+    value; ``ring`` is the ring activity per neuron. ``est_x, est_y, est_heading`` is the
+    estimated pose (local frame, rad).
     """
 
     step: int
@@ -122,10 +126,24 @@ class Snapshot:
 
     def full(self, k: int) -> NDArray[np.float32]:
         """Sheet ``k`` as an ``N x N`` array."""
-        out = np.zeros((self.size, self.size), np.float32)
-        r0, c0, a = self.crops[k]
+        return place(self.crops[k], self.size)
+
+
+def wraps_edge(crop: tuple[int, int, NDArray[Any]], size: int) -> bool:
+    """Whether a crop ``(row0, col0, values)`` runs across the sheet's edge (see :class:`Snapshot`)."""
+    r0, c0, a = crop
+    return r0 + a.shape[0] > size or c0 + a.shape[1] > size
+
+
+def place(crop: tuple[int, int, NDArray[Any]], size: int) -> NDArray[np.float32]:
+    """The ``size x size`` sheet holding ``crop`` (zero elsewhere; windows wrap on the torus)."""
+    out = np.zeros((size, size), np.float32)
+    r0, c0, a = crop
+    if wraps_edge(crop, size):
+        out[np.ix_((r0 + np.arange(a.shape[0])) % size, (c0 + np.arange(a.shape[1])) % size)] = a
+    else:
         out[r0 : r0 + a.shape[0], c0 : c0 + a.shape[1]] = a
-        return out
+    return out
 
 
 @dataclass(frozen=True)

@@ -42,16 +42,16 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
-import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 from rerun.chunk import Chunk
 
 from mcan.drive import Drive
 from mcan.tracker import Tracker, TrackResult
+from pipeline.logs import rerun_columns as rc
 from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status
 
 __all__ = ["COLORS", "FLIP", "RERUN_VERSION", "RerunSink", "blueprint", "check_rerun_version", "run_document"]
@@ -88,27 +88,11 @@ _SERIES_COLORS = ([230, 230, 230], COLORS["estimate"], COLORS["truth"], COLORS["
                   [120, 220, 120], [200, 160, 255])
 
 
-_BLOB_TYPE = rr.components.ImageBufferBatch([b"\0"]).as_arrow_array().type
-_FORMATS: dict[tuple[int, int, str], pa.Array] = {}
-
-
-def _image_columns(arrays: list[np.ndarray], dtype: Any) -> Any:
-    """``DepthImage`` columns (buffer, format) of ``arrays`` (2-D, any shapes) as ``dtype``,
-    built as Arrow arrays directly (Rerun converts lists of images one by one)."""
-    ch = "F16" if dtype == np.float16 else "F32"
-    flat = np.concatenate([np.ascontiguousarray(a, dtype=dtype).reshape(-1) for a in arrays]).view(np.uint8)
-    offsets = np.zeros(len(arrays) + 1, np.int32)
-    np.cumsum([a.size * np.dtype(dtype).itemsize for a in arrays], out=offsets[1:])
-    buffer = pa.ListArray.from_arrays(pa.array(offsets), pa.array(flat), type=_BLOB_TYPE)
-    keys = [(a.shape[1], a.shape[0], ch) for a in arrays]
-    for key in set(keys) - set(_FORMATS):
-        fmt = rr.components.ImageFormat(width=key[0], height=key[1], channel_datatype=key[2])  # type: ignore[arg-type]
-        _FORMATS[key] = rr.components.ImageFormatBatch([fmt]).as_arrow_array()
-    if len(set(keys)) == 1:
-        fmts = _FORMATS[keys[0]].take(pa.array(np.zeros(len(arrays), np.int32)))
-    else:
-        fmts = pa.concat_arrays([_FORMATS[key] for key in keys])
-    return rr.DepthImage.columns(buffer=buffer, format=fmts)
+#: Descriptors of the components written per block.
+_D = {"positions": rr.Points2D.descriptor_positions(), "scalars": rr.Scalars.descriptor_scalars(),
+      "text": rr.TextLog.descriptor_text(), "level": rr.TextLog.descriptor_level(),
+      "buffer": rr.DepthImage.descriptor_buffer(), "format": rr.DepthImage.descriptor_format(),
+      "translation": rr.Transform3D.descriptor_translation(), "vectors": rr.Arrows2D.descriptor_vectors()}
 
 
 def _bounds(lo: float, hi: float, margin: float = 0.06) -> list[float]:
@@ -277,9 +261,9 @@ class RerunSink:
     def on_snapshot(self, snap: Snapshot, tracker: Tracker) -> None:
         """Snapshots are written with the block that holds them."""
 
-    def _put(self, entity: str, *, indexes: list[rr.TimeColumn], columns: Any) -> None:
+    def _put(self, entity: str, indexes: list[rr.TimeColumn], *columns: rr.ComponentColumn) -> None:
         """Queue the columns of one entity as a chunk; :meth:`on_steps` sends the block's chunks."""
-        self._chunks.append(Chunk.from_columns(entity, indexes, columns))
+        self._chunks.append(rc.chunk(entity, indexes, columns))
 
     def on_steps(self, block: StepBlock) -> None:
         rec, meta = self._rec, self._meta
@@ -288,15 +272,13 @@ class RerunSink:
         b = block
         idx = self._idx(b.steps)
         deg = 180.0 / math.pi
-        pos = np.stack((np.column_stack((b.true_x, b.true_y)), np.column_stack((b.est_x, b.est_y))), axis=1)
-        self._put("/world/view/position", indexes=idx, columns=rr.Points2D.columns(
-            positions=pos.reshape(-1, 2).astype(np.float32)).partition(np.full(len(b), 2)))
+        pos = np.column_stack((b.true_x, b.true_y, b.est_x, b.est_y)).reshape(-1, 2)  # truth, estimate per step
+        self._put("/world/view/position", idx, rc.column(_D["positions"], rc.vectors(pos), np.full(len(b), 2)))
         moved = b.scale_index >= 0
         heading = np.mod(np.column_stack((b.est_heading, b.true_heading)) * deg + 180.0, 360.0) - 180.0
         values = np.column_stack((b.error, heading, b.heading_error * deg,
                                   np.where(moved, b.scale_index, np.nan), b.v, b.w))
-        self._put("/series", indexes=idx, columns=rr.Scalars.columns(
-            scalars=values.ravel()).partition(np.full(len(b), len(SERIES))))
+        self._put("/series", idx, rc.column(_D["scalars"], rc.scalars(values), np.full(len(b), len(SERIES))))
         self._events(b)
         # the estimated path, one segment per block (shown from the block's last step on)
         k = meta.settings.snapshot_every
@@ -304,9 +286,9 @@ class RerunSink:
         seg = np.vstack((*self._path[-1:], seg)).astype(np.float32)
         self._path = [seg[-1:]]
         last = int(b.steps[-1])
-        self._put(f"/world/view/estimate/path/{self._segments}", indexes=self._idx(np.array([last], np.int64)),
-                  columns=rr.LineStrips2D.columns(strips=[seg], colors=[COLORS["estimate"]], radii=[-1.5],
-                                                  draw_order=[20.0]))
+        self._put(f"/world/view/estimate/path/{self._segments}", self._idx(np.array([last], np.int64)),
+                  *rr.LineStrips2D.columns(strips=[seg], colors=[COLORS["estimate"]], radii=[-1.5],
+                                           draw_order=[20.0]))
         self._segments += 1
         if b.snapshots:
             self._snapshots(b.snapshots)
@@ -319,44 +301,38 @@ class RerunSink:
             self._flushed = now
 
     def _events(self, b: StepBlock) -> None:
-        rec = self._rec
-        assert rec is not None
         if not b.events:
             return
-        steps = np.array([e.step for e in b.events], np.int64)
-        idx = self._idx(steps)
-        self._put("/events", indexes=idx, columns=rr.TextLog.columns(
-            text=[e.text for e in b.events], level=["INFO" if e.kind == "scale" else "WARN" for e in b.events]))
+        idx = self._idx(np.array([e.step for e in b.events], np.int64))
+        self._put("/events", idx, rc.column(_D["text"], rc.strings([e.text for e in b.events])),
+                  rc.column(_D["level"], rc.strings(["INFO" if e.kind == "scale" else "WARN" for e in b.events])))
         marks = np.full((len(b.events), 2), np.nan)
         for i, e in enumerate(b.events):
             marks[i, 0 if e.kind == "scale" else 1] = e.sheet
-        self._put("/marks", indexes=idx, columns=rr.Scalars.columns(
-            scalars=marks.ravel()).partition(np.full(len(b.events), 2)))
+        self._put("/marks", idx, rc.column(_D["scalars"], rc.scalars(marks), np.full(len(b.events), 2)))
 
     def _snapshots(self, snaps: tuple[Snapshot, ...]) -> None:
-        rec, meta = self._rec, self._meta
-        assert rec is not None and meta is not None
+        """The bump windows (a window across the sheet's edge is drawn across it: the sheet is a
+        torus), the ring's activity, its polar curve and the heading arrow."""
         idx = self._idx(np.array([s.step for s in snaps], np.int64))
         for k in range(len(snaps[0].crops)):
             crops = [s.crops[k] for s in snaps]
-            ent = f"/activity/scale{k}/view/bump"
-            trans = rr.Transform3D.columns(translation=np.array([[c0, r0, 0.0] for r0, c0, _ in crops], np.float32))
-            image = _image_columns([a for _, _, a in crops], self.dtype)  # windows, or whole sheets at an edge
-            self._put(ent, indexes=idx, columns=[*image, *trans])
+            corners = np.array([[c0, r0, 0.0] for r0, c0, _ in crops], np.float32)
+            self._put(f"/activity/scale{k}/view/bump", idx,
+                      rc.column(_D["buffer"], rc.blobs([a for _, _, a in crops], self.dtype)),
+                      rc.column(_D["format"], rc.image_formats([a.shape for _, _, a in crops], self.dtype)),
+                      rc.column(_D["translation"], rc.vectors(corners)))
         rings = np.stack([s.ring for s in snaps]).astype(np.float32)
-        buffer = pa.ListArray.from_arrays(pa.array(np.arange(len(snaps) + 1, dtype=np.int32) * rings[0].nbytes),
-                                          pa.array(rings.reshape(-1).view(np.uint8)), type=_BLOB_TYPE)
-        self._put("/activity/ring", indexes=idx, columns=rr.DepthImage.columns(buffer=buffer))
+        self._put("/activity/ring", idx, rc.column(_D["buffer"], rc.blobs(list(rings), np.float32)))
         n = rings.shape[1]
         theta = np.arange(n) * (2.0 * math.pi / n)
         peak = rings.max(axis=1, keepdims=True)
         radius = 1.0 + 0.5 * rings / np.where(peak > 0, peak, 1.0)
-        pts = np.stack((radius * np.cos(theta), radius * np.sin(theta)), axis=-1).astype(np.float32)
-        self._put("/hd_ring/view/polar", indexes=idx, columns=rr.Points2D.columns(
-            positions=pts.reshape(-1, 2)).partition(np.full(len(snaps), n)))
+        pts = np.stack((radius * np.cos(theta), radius * np.sin(theta)), axis=-1).reshape(-1, 2)
+        self._put("/hd_ring/view/polar", idx, rc.column(_D["positions"], rc.vectors(pts), np.full(len(snaps), n)))
         h = np.array([s.est_heading for s in snaps])
-        vec = (1.45 * np.column_stack((np.cos(h), np.sin(h)))).astype(np.float32)
-        self._put("/hd_ring/view/heading", indexes=idx, columns=rr.Arrows2D.columns(vectors=vec))
+        self._put("/hd_ring/view/heading", idx,
+                  rc.column(_D["vectors"], rc.vectors(1.45 * np.column_stack((np.cos(h), np.sin(h))))))
 
     # ----------------------------------------------------------------------------------------
     def on_finish(self, result: TrackResult | None, error: BaseException | None = None) -> None:

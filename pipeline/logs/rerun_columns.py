@@ -1,0 +1,100 @@
+"""Rerun component columns built as Arrow arrays straight from numpy.
+
+Rerun's archetype ``columns()`` helpers validate and convert every argument in Python, which
+for a block of a run costs more than the tracking it describes. The columns here carry the
+same components (the descriptors and Arrow types are Rerun's own, read from the SDK once)
+and go through the public :class:`rerun.ComponentColumn` / :class:`rerun.chunk.Chunk` API;
+the tests read every one of them back with Rerun's reader.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+from rerun.chunk import Chunk
+
+__all__ = ["FLOAT_CHANNELS", "blobs", "chunk", "column", "image_formats", "scalars", "strings", "vectors"]
+
+
+def _type(batch: Any) -> pa.DataType:
+    return batch.as_arrow_array().type
+
+
+_VEC = {2: _type(rr.components.Position2DBatch([[0.0, 0.0]])), 3: _type(rr.components.Translation3DBatch([[0.0] * 3]))}
+_BLOB = _type(rr.components.ImageBufferBatch([b"\0"]))
+#: Rerun's channel datatype name of each numpy float type of an image.
+FLOAT_CHANNELS = {np.dtype(np.float16): "F16", np.dtype(np.float32): "F32"}
+_FORMATS: dict[tuple[int, int, str], pa.Array] = {}
+
+
+class _Batch:
+    """A ready Arrow array as Rerun's ``ComponentBatchLike``."""
+
+    __slots__ = ("array", "descriptor")
+
+    def __init__(self, descriptor: rr.ComponentDescriptor, array: pa.Array) -> None:
+        self.descriptor, self.array = descriptor, array
+
+    def component_descriptor(self) -> rr.ComponentDescriptor:
+        return self.descriptor
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+def column(descriptor: rr.ComponentDescriptor, array: pa.Array, lengths: Sequence[int] | np.ndarray | None = None,
+           ) -> rr.ComponentColumn:
+    """A column of ``array`` for ``descriptor`` (e.g. ``rr.Points2D.descriptor_positions()``):
+    one row per element, or rows of ``lengths`` elements."""
+    if lengths is None:
+        offsets = np.arange(len(array) + 1, dtype=np.int32)
+    else:
+        offsets = np.zeros(len(lengths) + 1, np.int32)
+        np.cumsum(lengths, out=offsets[1:])
+    return rr.ComponentColumn(descriptor, _Batch(descriptor, array), offsets=offsets)
+
+
+def vectors(values: np.ndarray) -> pa.Array:
+    """``(n, 2)`` or ``(n, 3)`` values as Rerun float32 vectors (positions, translations, ...)."""
+    v = np.ascontiguousarray(values, dtype=np.float32)
+    return pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), type=_VEC[v.shape[1]])
+
+
+def scalars(values: np.ndarray) -> pa.Array:
+    """Float64 scalars (``Scalars:scalars``)."""
+    return pa.array(np.ascontiguousarray(values, dtype=np.float64).reshape(-1))
+
+
+def strings(values: Sequence[str]) -> pa.Array:
+    """UTF-8 strings (text, log levels)."""
+    return pa.array(list(values), type=pa.string())
+
+
+def blobs(arrays: Sequence[np.ndarray], dtype: Any) -> pa.Array:
+    """Each array's bytes as ``dtype`` (an image buffer per element)."""
+    flat = [np.ascontiguousarray(a, dtype=dtype).reshape(-1) for a in arrays]
+    offsets = np.zeros(len(flat) + 1, np.int32)
+    np.cumsum([a.nbytes for a in flat], out=offsets[1:])
+    data = np.concatenate(flat).view(np.uint8) if flat else np.zeros(0, np.uint8)
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(data), type=_BLOB)
+
+
+def image_formats(shapes: Sequence[tuple[int, int]], dtype: Any) -> pa.Array:
+    """``ImageFormat`` of single-channel images of ``(rows, cols)`` shapes and float ``dtype``."""
+    ch = FLOAT_CHANNELS[np.dtype(dtype)]
+    keys = [(cols, rows, ch) for rows, cols in shapes]
+    for key in set(keys) - set(_FORMATS):
+        fmt = rr.components.ImageFormat(width=key[0], height=key[1], channel_datatype=key[2])  # type: ignore[arg-type]
+        _FORMATS[key] = rr.components.ImageFormatBatch([fmt]).as_arrow_array()
+    if len(set(keys)) == 1:
+        return _FORMATS[keys[0]].take(pa.array(np.zeros(len(keys), np.int32)))
+    return pa.concat_arrays([_FORMATS[key] for key in keys])
+
+
+def chunk(entity: str, indexes: Sequence[rr.TimeColumn], columns: Sequence[rr.ComponentColumn]) -> Chunk:
+    """A chunk of ``entity`` (no indexes: static)."""
+    return Chunk.from_columns(entity, indexes, columns)
