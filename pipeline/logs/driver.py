@@ -341,10 +341,12 @@ class _LoggedRun:
         self.result: TrackResult | None = None
         self.error: BaseException | None = None
         self.writer: SinkThread | None = None
+        self.listeners = False  # a sink has on_snapshot
 
     def track(self, writer: SinkThread) -> TrackResult:
         """The whole drive; on any exception, records what was tracked and re-raises."""
         self.writer = writer
+        self.listeners = any(hasattr(sink, "on_snapshot") for sink in writer.sinks)
         meta, drive, settings, stream = self.meta, self.drive, self.settings, self.stream
         try:
             writer.start_sinks(lambda sink: sink.on_start(meta, drive))  # while the first block is tracked
@@ -364,7 +366,7 @@ class _LoggedRun:
                 writer.check()
                 if stream.due(FLUSH_SECONDS / 2 if by_rate else FLUSH_SECONDS):
                     self.deliver()
-                elif writer.idle:
+                elif writer.is_started:
                     self._show()
             self.deliver()
             self.result = stream.result()
@@ -402,19 +404,22 @@ class _LoggedRun:
             raise rec.error
 
     def _show(self) -> None:
-        """Call every started sink's ``on_snapshot`` on the pending snapshots (the sinks have
-        started: the writer is idle); a sink's error cuts the run at that snapshot's step."""
+        """Call ``on_snapshot`` of every started sink that has one on the pending snapshots
+        (after waiting for the sinks to start); a sink's error cuts the run at that
+        snapshot's step. Without such a sink the snapshots just join the next block."""
         writer, stream = self.writer, self.stream
         assert writer is not None
-        writer.wait()
-        writer.check()
         snaps, self.pending = self.pending, []
+        if self.listeners:
+            writer.wait_started()
+            writer.check()
         for snap in snaps:
             if stream.stop_at is not None and snap.step > stream.stop_at:
                 break
             try:
-                for sink in writer.started:
-                    sink.on_snapshot(snap, self.tracker)
+                for sink in writer.started if self.listeners else ():
+                    if hasattr(sink, "on_snapshot"):
+                        sink.on_snapshot(snap, self.tracker)
             except BaseException:
                 stream.stop_at = snap.step
                 stream.snaps.append(snap)

@@ -43,10 +43,11 @@ import json
 import math
 import warnings
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
-import mcap_protobuf.schema
+import foxglove
 import numpy as np
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions, MCAPWriter
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
@@ -57,16 +58,16 @@ from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf.message import Message
 from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
 
 from mcan.drive import Drive
-from mcan.tracker import Tracker, TrackResult
+from mcan.tracker import TrackResult
 from pipeline.logs import pb
 from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status, wraps_edge
 
 __all__ = ["FRAMES", "JSON_SCHEMAS", "TOPICS", "McapSink", "decode_activity_block", "decode_step_block"]
 
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+_COMPRESSION = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}
 #: Topics of every level, the extra ones of ``full`` (``{k}`` = sheet) and the map fixes.
 TOPICS = {
     "light": ("/steps", "/tf", "/path/truth", "/path/estimate", "/metrics", "/events"),
@@ -141,11 +142,10 @@ class McapSink:
             raise ValueError(f"McapSink: compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
         self.path = Path(path)
         self.compression = compression
-        self._file: IO[bytes] | None = None
-        self._writer: Writer | None = None
+        self._writer: MCAPWriter | None = None
+        self._context: foxglove.Context | None = None
         self._meta: RunMeta | None = None
-        self._ch: dict[str, int] = {}
-        self._seq: dict[int, int] = {}
+        self._ch: dict[str, foxglove.Channel] = {}
         self._to_lonlat: Any = None
         self._path: list[np.ndarray] = []
         self._ring_radius = 1.0
@@ -162,11 +162,11 @@ class McapSink:
     def on_start(self, meta: RunMeta, drive: Drive) -> None:
         self._meta = meta
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = self.path.open("wb")
-        w = Writer(self._file, compression=_COMPRESSION[self.compression])
+        self._context = foxglove.Context()  # this file's own channels
+        w = foxglove.open_mcap(self.path, allow_overwrite=True, context=self._context,
+                               writer_options=MCAPWriteOptions(compression=_COMPRESSION[self.compression], profile=""))
         self._writer = w
-        w.start(profile="", library="mcan")
-        pb_sid = {m: mcap_protobuf.schema.register_schema(w, m) for m in (
+        pb_sid = {m: _protobuf_schema(m) for m in (
             pb.StepBlockMsg, FrameTransforms, PosesInFrame, LocationFix, RawImage, pb.ActivityBlock, SceneUpdate)}
         self._channel("/steps", pb_sid[pb.StepBlockMsg], {"frame_id": "map", "rate": "one message per block"})
         self._channel("/tf", pb_sid[FrameTransforms])
@@ -179,7 +179,8 @@ class McapSink:
         for topic, schema in JSON_SCHEMAS.items():
             if topic.startswith("/activity") and not meta.settings.snapshots:
                 continue
-            sid = w.register_schema(schema["title"], SchemaEncoding.JSONSchema, json.dumps(schema).encode())
+            sid = foxglove.Schema(name=schema["title"], encoding=SchemaEncoding.JSONSchema,
+                                  data=json.dumps(schema).encode())
             self._channel(topic, sid, encoding=MessageEncoding.JSON)
         if meta.settings.snapshots:
             for k, s in enumerate(meta.scales):
@@ -197,9 +198,9 @@ class McapSink:
         tick = (step % meta.settings.viewer_every == 0) | (step == drive.n_steps)
         ox, oy = meta.origin
         self._poses("/path/truth", int(meta.step_ns(0)), drive.x[tick] - ox, drive.y[tick] - oy, drive.heading[tick])
-        w.flush()  # type: ignore[no-untyped-call]
+        w.flush()
 
-    def _write_metadata(self, w: Writer, meta: RunMeta) -> None:
+    def _write_metadata(self, w: MCAPWriter, meta: RunMeta) -> None:
         run = {
             "drive": meta.drive_name, "model": meta.model, "recording_id": meta.recording_id,
             "n_steps": str(meta.n_steps), "dt_s": repr(meta.dt),
@@ -212,23 +213,18 @@ class McapSink:
             "time": "log_time = time_origin_ns + step * dt",
         }
         run.update({k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in meta.extra.items()})
-        w.add_metadata("run", run)
-        w.add_metadata("config", {"json": json.dumps(meta.config, sort_keys=True), "sha256": meta.config_hash})
-        w.add_metadata("versions", dict(meta.versions))
+        w.write_metadata("run", run)
+        w.write_metadata("config", {"json": json.dumps(meta.config, sort_keys=True), "sha256": meta.config_hash})
+        w.write_metadata("versions", dict(meta.versions))
 
-    def _channel(self, topic: str, sid: int, metadata: dict[str, str] | None = None,
+    def _channel(self, topic: str, schema: foxglove.Schema, metadata: dict[str, str] | None = None,
                  encoding: str = MessageEncoding.Protobuf) -> None:
-        assert self._writer is not None
-        cid = self._writer.register_channel(topic, encoding, sid, metadata or {})
-        self._ch[topic] = cid
-        self._seq[cid] = 0
+        self._ch[topic] = foxglove.Channel(topic, message_encoding=encoding, schema=schema, metadata=metadata or {},
+                                           context=self._context)
 
     def _add(self, topic: str, ns: int, data: bytes) -> None:
-        assert self._writer is not None
-        cid = self._ch[topic]
-        seq = self._seq[cid]
-        self._seq[cid] = seq + 1
-        self._writer.add_message(cid, ns, data, ns, seq)
+        """One message (``log_time = publish_time = ns``; the channel counts the sequence)."""
+        self._ch[topic].log(data, log_time=ns)
 
     def _poses(self, topic: str, ns: int, x: np.ndarray, y: np.ndarray, h: np.ndarray) -> None:
         head = PosesInFrame(frame_id="map")
@@ -236,9 +232,6 @@ class McapSink:
         self._add(topic, ns, head.SerializeToString() + pb.poses_blob(3, x, y, h))
 
     # ----------------------------------------------------------------------------------------
-    def on_snapshot(self, snap: Snapshot, tracker: Tracker) -> None:
-        """Snapshots are written with the block that holds them."""
-
     def on_steps(self, block: StepBlock) -> None:
         meta, w = self._meta, self._writer
         if w is None or meta is None or len(block) == 0:
@@ -263,7 +256,7 @@ class McapSink:
             for snap in block.snapshots:
                 if (snap.step // meta.settings.snapshot_every) % every == 0 or snap.step == meta.n_steps:
                     self._snapshot(snap)
-        w.flush()  # type: ignore[no-untyped-call]
+        w.flush()
         self._steps_written = int(block.steps[-1])
 
     def _ticks(self, b: StepBlock, ns: np.ndarray, tick: np.ndarray) -> None:
@@ -364,17 +357,24 @@ class McapSink:
 
     # ----------------------------------------------------------------------------------------
     def on_finish(self, result: TrackResult | None, error: BaseException | None = None) -> None:
-        w, f = self._writer, self._file
-        self._writer, self._file = None, None
+        w = self._writer
+        self._writer = None
+        if w is None:
+            return
         try:
-            if w is not None:
-                status = error_status(error, result)
-                status["steps_in_file"] = str(self._steps_written)
-                w.add_metadata("status", status)
-                w.finish()  # type: ignore[no-untyped-call]
+            status = error_status(error, result)
+            status["steps_in_file"] = str(self._steps_written)
+            w.write_metadata("status", status)
         finally:
-            if f is not None:
-                f.close()
+            w.close()  # the summary: what the file holds
+            self._ch.clear()
+
+
+def _protobuf_schema(message: type[Message]) -> foxglove.Schema:
+    """The MCAP schema of a protobuf message class (its file descriptor set, as Foxglove and
+    ``mcap_protobuf`` read it)."""
+    return foxglove.Schema(name=message.DESCRIPTOR.full_name, encoding=SchemaEncoding.Protobuf,
+                           data=build_file_descriptor_set(message).SerializeToString())
 
 
 def _activity(snaps: tuple[Snapshot, ...]) -> bytes:

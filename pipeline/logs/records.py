@@ -213,14 +213,17 @@ class StepBlock:
 
 @runtime_checkable
 class Sink(Protocol):
-    """Receiver of the records of one run."""
+    """Receiver of the records of one run (its methods run in the writer thread).
+
+    A sink may also define ``on_snapshot(snap, tracker)``: it is then called in the tracking
+    thread with each snapshot (``full`` level) before the block that holds it is handed over,
+    and an exception there ends the run at that snapshot's step. The tracker may already be
+    past ``snap.step`` (snapshots are recorded inside its loop). The file sinks have none, so
+    nothing waits for them to start.
+    """
 
     def on_start(self, meta: RunMeta, drive: Drive) -> None:
         """Open the output; ``drive`` gives the ground truth of the whole drive."""
-
-    def on_snapshot(self, snap: Snapshot, tracker: Tracker) -> None:
-        """A snapshot was taken (``full`` level); it also arrives in the next block. The
-        tracker may already be past ``snap.step`` (snapshots are recorded inside its loop)."""
 
     def on_steps(self, block: StepBlock) -> None:
         """Per-step records of the next segment (write them now)."""
@@ -263,7 +266,7 @@ def config_hash(config: Mapping[str, Any]) -> str:
 
 
 _VERSION_PACKAGES = (
-    "mcan", "numpy", "numba", "scipy", "mcap", "mcap-protobuf-support", "foxglove-schemas-protobuf",
+    "mcan", "numpy", "numba", "scipy", "mcap", "mcap-protobuf-support", "foxglove-sdk", "foxglove-schemas-protobuf",
     "protobuf", "rerun-sdk", "hydra-core", "omegaconf", "pyproj",
 )
 

@@ -50,7 +50,7 @@ import rerun.blueprint as rrb
 from rerun.chunk import Chunk
 
 from mcan.drive import Drive
-from mcan.tracker import Tracker, TrackResult
+from mcan.tracker import TrackResult
 from pipeline.logs import rerun_columns as rc
 from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status
 
@@ -257,9 +257,6 @@ class RerunSink:
         assert self._meta is not None
         return [rr.TimeColumn("step", sequence=steps),
                 rr.TimeColumn("time", timestamp=self._meta.step_ns(steps).astype("datetime64[ns]"))]
-
-    def on_snapshot(self, snap: Snapshot, tracker: Tracker) -> None:
-        """Snapshots are written with the block that holds them."""
 
     def _put(self, entity: str, indexes: list[rr.TimeColumn], *columns: rr.ComponentColumn) -> None:
         """Queue the columns of one entity as a chunk; :meth:`on_steps` sends the block's chunks."""

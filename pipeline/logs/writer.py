@@ -24,7 +24,7 @@ __all__ = ["SWITCH_INTERVAL_S", "SinkThread", "switch_interval"]
 #: The interpreter's thread switch interval while a run is logged (s; Python's default is
 #: 0.005). The tracker thread holds the GIL only between two compiled calls; a short interval
 #: lets it take the GIL back from the writer at once instead of waiting up to 5 ms per block.
-SWITCH_INTERVAL_S = 0.0005
+SWITCH_INTERVAL_S = 0.0002
 
 Job = Callable[[], None]
 
@@ -43,6 +43,9 @@ def switch_interval(seconds: float = SWITCH_INTERVAL_S) -> Iterator[None]:
 class SinkThread:
     """Runs jobs for ``sinks`` in a daemon thread, one at a time and in order.
 
+    The start job (:meth:`start_sinks`) does not hold up the first block: a block may be
+    queued behind it, and every later block waits until the one before it is written.
+
     Attributes
     ----------
     started:
@@ -56,24 +59,31 @@ class SinkThread:
         self.started: list[Sink] = []
         self.error: BaseException | None = None
         self._raised = False
-        self._jobs: queue.SimpleQueue[Job | None] = queue.SimpleQueue()
-        self._idle = threading.Event()
-        self._idle.set()
+        self._jobs: queue.SimpleQueue[tuple[Job, bool] | None] = queue.SimpleQueue()
+        self._cv = threading.Condition()
+        self._blocks = 0  # block jobs queued or running
+        self._starting = False  # the start job is queued or running
         self._thread = threading.Thread(target=self._loop, name="mcan-logs", daemon=True)
         self._thread.start()
 
     def _loop(self) -> None:
         while True:
-            job = self._jobs.get()
-            if job is None:
+            item = self._jobs.get()
+            if item is None:
                 return
+            job, is_start = item
             try:
                 if self.error is None:
                     job()
             except BaseException as exc:  # handed to the caller's thread by check()
                 self.error = exc
             finally:
-                self._idle.set()
+                with self._cv:
+                    if is_start:
+                        self._starting = False
+                    else:
+                        self._blocks -= 1
+                    self._cv.notify_all()
 
     def check(self) -> None:
         """Raise the job error, once (the caller then finishes the run)."""
@@ -83,29 +93,45 @@ class SinkThread:
 
     @property
     def idle(self) -> bool:
-        """Whether no job is in flight."""
-        return self._idle.is_set()
+        """Whether no job is queued or running."""
+        return not self._starting and self._blocks == 0
+
+    @property
+    def is_started(self) -> bool:
+        """Whether the start job is done (the sinks that started are in :attr:`started`)."""
+        return not self._starting
+
+    def _wait(self, done: Callable[[], bool]) -> None:
+        with self._cv:
+            self._cv.wait_for(done)
 
     def wait(self) -> None:
-        """Block until the job in flight is done."""
-        self._idle.wait()
+        """Block until every job is done."""
+        self._wait(lambda: self.idle)
+
+    def wait_started(self) -> None:
+        """Block until the start job is done."""
+        self._wait(lambda: self.is_started)
 
     def submit(self, job: Job) -> None:
-        """Wait for the job in flight, raise its error if it failed, then start ``job``."""
-        self.wait()
+        """Wait until the block before is written, raise a job's error, then queue ``job``."""
+        self._wait(lambda: self._blocks == 0)
         self.check()
-        self._idle.clear()
-        self._jobs.put(job)
+        with self._cv:
+            self._blocks += 1
+        self._jobs.put((job, False))
 
     def start_sinks(self, start: Callable[[Sink], None]) -> None:
-        """Submit ``start(sink)`` for every sink, in order; each that returns joins :attr:`started`."""
+        """Queue ``start(sink)`` for every sink, in order; each that returns joins :attr:`started`."""
 
         def job() -> None:
             for sink in self.sinks:
                 start(sink)
                 self.started.append(sink)
 
-        self.submit(job)
+        with self._cv:
+            self._starting = True
+        self._jobs.put((job, True))
 
     def each(self, call: Callable[[Sink], None]) -> None:
         """Submit ``call(sink)`` for every started sink, in order."""
@@ -117,7 +143,7 @@ class SinkThread:
         self.submit(job)
 
     def stop(self) -> None:
-        """Let the job in flight end and stop the thread (the sinks stay open)."""
+        """Let the queued jobs end and stop the thread (the sinks stay open)."""
         self.wait()
         self._jobs.put(None)
         self._thread.join()
