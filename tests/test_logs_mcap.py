@@ -134,7 +134,7 @@ def test_full_run_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, com
     assert [step for step, _, _ in snaps] == snap_steps
     crossing = [s for s in snaps if any(wraps_edge(c, 32) for c in s[1])]  # a bump across an edge
     win = int(meta["run"]["snapshot_window"])
-    assert crossing and all(c[2].shape == (win, win) for s in crossing for c in s[1])  # small windows
+    assert crossing and all(max(c[2].shape) <= win for s in crossing for c in s[1])  # small windows
     for step, crops, ring in snaps[::5] + snaps[-1:] + crossing[:5]:
         for k, crop in enumerate(crops):
             np.testing.assert_array_equal(place(crop, 32), cap.maps[step][k].astype(np.float32))

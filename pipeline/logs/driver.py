@@ -14,7 +14,8 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -85,9 +86,18 @@ def _corner(s0: int, ln: int, n: int, window: int) -> int:
     return (s0 - (window - ln) // 2) % n
 
 
+def _support(window: NDArray[np.float32], r: int, c: int, box: Sequence[int], n: int,
+             ) -> tuple[int, int, NDArray[np.float32]]:
+    """The part of a ``window`` cut at ``(r, c)`` that covers the support ``box`` = ``(row0,
+    n_rows, col0, n_cols)`` (cells on the torus; every active cell is in it)."""
+    r0, nr, c0, nc = box
+    dr, dc = (r0 - r) % n, (c0 - c) % n
+    return r0 % n, c0 % n, window[dr : dr + nr, dc : dc + nc]
+
+
 def take_snapshot(tracker: Tracker, step: int, origin: tuple[float, float], window: int) -> Snapshot:
-    """The exact activity of every network: per sheet a ``window x window`` cut on the torus
-    that holds all its non-zero cells (the whole sheet when the bump is wider than the window)."""
+    """The exact activity of every network: per sheet the bump's support box, cut on the torus
+    from a ``window x window`` window (the whole sheet when the bump is wider than the window)."""
     sheets: NDArray[np.float64] | None = getattr(tracker, "_sheets", None)
     boxes: NDArray[np.int64] | None = getattr(tracker, "_bbs", None)
     if sheets is None or boxes is None:  # no support boxes kept: find them
@@ -103,7 +113,7 @@ def take_snapshot(tracker: Tracker, step: int, origin: tuple[float, float], wind
         r, c = _corner(r0, nr, n, window), _corner(c0, nc, n, window)
         cut = sheets[k, r : r + window, c : c + window] if r + window <= n and c + window <= n else \
             sheets[k][np.ix_((r + span) % n, (c + span) % n)]
-        crops.append((r, c, cut.astype(np.float32)))
+        crops.append(_support(cut.astype(np.float32), r, c, (r0, nr, c0, nc), n))
     ring = tracker.ring_activity.astype(np.float32)
     pose = tracker.pose
     return Snapshot(step, tuple(crops), ring, n, pose.x - origin[0], pose.y - origin[1], pose.heading)
@@ -114,8 +124,8 @@ def recorded_snapshots(rec: ActivityRecord, poses: TrackResult, first_step: int,
     """The :class:`Snapshot` s of ``rec``, the same as :func:`take_snapshot` gives from the state.
 
     ``poses`` holds the estimates from step ``first_step`` on (index 0 = that step). Each sheet
-    gets its window (cut on the torus: it may run across the sheet's edges); a sheet whose bump
-    outgrew the window is given whole.
+    gets the support box of its bump, cut from its window (on the torus: it may run across the
+    sheet's edges); a sheet whose bump outgrew the window is given whole.
     """
     out = []
     window = rec.windows.shape[2]
@@ -123,9 +133,9 @@ def recorded_snapshots(rec: ActivityRecord, poses: TrackResult, first_step: int,
                                                    strict=True)):
         whole = rec.whole.get(i)
         crops = []
-        for k, ((_, nr, _, nc), (r, c)) in enumerate(zip(boxes, corners, strict=True)):
-            if (nr <= window and nc <= window) or whole is None:
-                crops.append((r, c, rec.windows[i, k]))
+        for k, (box, (r, c)) in enumerate(zip(boxes, corners, strict=True)):
+            if (box[1] <= window and box[3] <= window) or whole is None:
+                crops.append(_support(rec.windows[i, k], r, c, box, size))
             else:
                 crops.append((0, 0, whole[k]))
         j = step - first_step
@@ -148,6 +158,21 @@ def _box(a: NDArray[np.float64]) -> tuple[int, int, int, int]:
     return int(rows[0]), int(rows[-1] - rows[0] + 1), int(cols[0]), int(cols[-1] - cols[0] + 1)
 
 
+@dataclass(frozen=True)
+class _Recorded:
+    """The snapshots a compiled tracker call recorded, turned into :class:`Snapshot` s when
+    needed (in the writer thread when no sink looks at them as they come)."""
+
+    activity: ActivityRecord
+    result: TrackResult
+    first_step: int
+    origin: tuple[float, float]
+    size: int
+
+    def snapshots(self) -> list[Snapshot]:
+        return recorded_snapshots(self.activity, self.result, self.first_step, self.origin, self.size)
+
+
 class _Stream:
     """Poses of the run so far, and which of them the sinks have received.
 
@@ -162,7 +187,7 @@ class _Stream:
         self.x, self.y, self.h = [np.array([p.x])], [np.array([p.y])], [np.array([p.heading])]
         self.scale: list[NDArray[Any]] = [np.zeros(0, np.int8)]
         self.wraps: list[NDArray[Any]] = [np.zeros((0, n_scales, 2), np.int32)]
-        self.snaps: list[Snapshot] = []
+        self.snaps: list[Snapshot | _Recorded] = []
         self.sent_pieces, self.sent_poses = 0, 0
         self.prev_scale, self.prev_wraps = -1, np.zeros((n_scales, 2), np.int32)
         self.n_scales = n_scales
@@ -189,32 +214,31 @@ class _Stream:
         """Whether :data:`BLOCK_STEPS` poses wait, or ``seconds`` of wall time passed since the last block."""
         return self.n_poses - self.sent_poses >= BLOCK_STEPS or time.perf_counter() - self.last_send >= seconds
 
-    def next_block(self) -> StepBlock | None:
-        """The poses (and snapshots) not yet handed over, as one block."""
+    def next_block(self) -> Callable[[], StepBlock] | None:
+        """The poses (and snapshots) not yet handed over, as a function that builds their
+        block (called in the writer thread, in order: it keeps the event state)."""
         p, lo = self.sent_pieces, self.sent_poses
         if p == len(self.x) and not self.snaps:
             return None
-        x, y, h = (np.concatenate(a[p:]) for a in (self.x, self.y, self.h))
-        sc = np.concatenate(self.scale[p:]) if len(self.scale) > p else np.zeros(0, np.int8)
-        wr = np.concatenate(self.wraps[p:])
-        if self.stop_at is not None:  # nothing after the step the run was cut at
-            keep = max(0, self.stop_at + 1 - lo)
-            first = 1 if lo == 0 else 0
-            x, y, h, sc, wr = x[:keep], y[:keep], h[:keep], sc[: max(0, keep - first)], wr[: max(0, keep - first)]
+        pieces = [a[p:] for a in (self.x, self.y, self.h, self.scale, self.wraps)]
+        snaps, self.snaps = self.snaps, []
+        n = sum(a.size for a in pieces[0])
+        keep = n if self.stop_at is None else max(0, min(n, self.stop_at + 1 - lo))  # nothing after a cut
         self.sent_pieces = len(self.x)
-        if x.size == 0 and not self.snaps:
+        if keep == 0 and not snaps:
             return None
-        block = self._block(x, y, h, sc, wr, lo)
-        self.sent_poses = lo + x.size
+        self.sent_poses = lo + keep
         self.last_send = time.perf_counter()
-        return block
+        return lambda: self._block(pieces, snaps, lo, keep)
 
-    def _block(self, x: NDArray[Any], y: NDArray[Any], h: NDArray[Any], scale: NDArray[Any], wraps: NDArray[Any],
-               lo: int) -> StepBlock:
+    def _block(self, pieces: list[list[NDArray[Any]]], snaps: list[Snapshot | _Recorded], lo: int,
+               keep: int) -> StepBlock:
         d, (ox, oy) = self.drive, self.meta.origin
-        hi = lo + x.size
+        hi, first = lo + keep, 1 if lo == 0 else 0
+        x, y, h = (np.concatenate(a)[:keep] for a in pieces[:3])
+        scale = np.concatenate(pieces[3])[: keep - first] if pieces[3] else np.zeros(0, np.int8)
+        wraps = np.concatenate(pieces[4])[: keep - first]
         steps = np.arange(lo, hi, dtype=np.int64)
-        first = 1 if lo == 0 else 0
         v, w = np.full(steps.size, np.nan), np.full(steps.size, np.nan)
         sc = np.full(steps.size, -1, dtype=np.int8)
         wr = np.zeros((steps.size, self.n_scales, 2), np.int32)
@@ -222,10 +246,9 @@ class _Stream:
         sc[first:], wr[first:] = scale, wraps
         tx, ty, th = d.x[lo:hi], d.y[lo:hi], d.heading[lo:hi]
         events = self._events(steps[first:], scale, wraps)
-        snaps = tuple(s for s in self.snaps if s.step < hi)  # a failed call's snapshots have no poses
-        self.snaps = []
+        shots = [s for item in snaps for s in (item.snapshots() if isinstance(item, _Recorded) else (item,))]
         return StepBlock(steps, v, w, x - ox, y - oy, h, tx - ox, ty - oy, th, sc, np.hypot(x - tx, y - ty),
-                         wrap_angle(h - th), wr, snaps, events)
+                         wrap_angle(h - th), wr, tuple(s for s in shots if s.step < hi), events)
 
     def _events(self, steps: NDArray[Any], scale: NDArray[Any], wraps: NDArray[Any]) -> tuple[Event, ...]:
         out: list[Event] = []
@@ -337,7 +360,7 @@ class _LoggedRun:
         self.meta = build_meta(tracker, drive, settings, {"snapshot_window": self.window, **run_meta}, out)
         self.stream = _Stream(tracker, drive, self.meta)
         self.recorded = settings.snapshots and isinstance(tracker, Tracker)
-        self.pending: list[Snapshot] = []  # taken, not yet shown to the sinks' on_snapshot
+        self.pending: list[Snapshot | _Recorded] = []  # taken, not yet shown to a sink's on_snapshot
         self.result: TrackResult | None = None
         self.error: BaseException | None = None
         self.writer: SinkThread | None = None
@@ -396,7 +419,7 @@ class _LoggedRun:
             return
         assert isinstance(tracker, Tracker)
         rec = tracker.run_recorded(drive.v[lo:hi], drive.w[lo:hi], every=k, window=self.window)
-        self.pending += recorded_snapshots(rec.activity, rec.result, lo, self.meta.origin, tracker.config.size)
+        self.pending.append(_Recorded(rec.activity, rec.result, lo, self.meta.origin, tracker.config.size))
         if rec.error is None and hi == drive.n_steps and hi % k:
             self.pending.append(self._now(hi))  # the last pose, as every run's last snapshot
         self.stream.add(rec.result)
@@ -409,15 +432,18 @@ class _LoggedRun:
         snapshot's step. Without such a sink the snapshots just join the next block."""
         writer, stream = self.writer, self.stream
         assert writer is not None
-        snaps, self.pending = self.pending, []
-        if self.listeners:
-            writer.wait_started()
-            writer.check()
+        items, self.pending = self.pending, []
+        if not self.listeners:
+            stream.snaps += items
+            return
+        writer.wait_started()
+        writer.check()
+        snaps = [s for item in items for s in (item.snapshots() if isinstance(item, _Recorded) else (item,))]
         for snap in snaps:
             if stream.stop_at is not None and snap.step > stream.stop_at:
                 break
             try:
-                for sink in writer.started if self.listeners else ():
+                for sink in writer.started:
                     if hasattr(sink, "on_snapshot"):
                         sink.on_snapshot(snap, self.tracker)
             except BaseException:
@@ -432,9 +458,9 @@ class _LoggedRun:
         assert writer is not None
         with signals_deferred():  # a Ctrl-C while waiting for the writer lands after the hand-over
             self._show()
-            block = self.stream.next_block()
-            if block is not None:
-                writer.each(lambda sink: sink.on_steps(block))
+            make = self.stream.next_block()
+            if make is not None:
+                writer.blocks(make)
 
 
 def _close(writer: SinkThread, run: _LoggedRun) -> None:

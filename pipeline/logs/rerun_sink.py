@@ -325,8 +325,10 @@ class RerunSink:
         theta = np.arange(n) * (2.0 * math.pi / n)
         peak = rings.max(axis=1, keepdims=True)
         radius = 1.0 + 0.5 * rings / np.where(peak > 0, peak, 1.0)
-        pts = np.stack((radius * np.cos(theta), radius * np.sin(theta)), axis=-1).reshape(-1, 2)
-        self._put("/hd_ring/view/polar", idx, rc.column(_D["positions"], rc.vectors(pts), np.full(len(snaps), n)))
+        drawn = rings > 0  # and one neuron either side: elsewhere the curve is the reference circle
+        drawn |= np.roll(drawn, 1, axis=1) | np.roll(drawn, -1, axis=1)
+        pts = np.stack((radius * np.cos(theta), radius * np.sin(theta)), axis=-1)[drawn]
+        self._put("/hd_ring/view/polar", idx, rc.column(_D["positions"], rc.vectors(pts), drawn.sum(axis=1)))
         h = np.array([s.est_heading for s in snaps])
         self._put("/hd_ring/view/heading", idx,
                   rc.column(_D["vectors"], rc.vectors(1.45 * np.column_stack((np.cos(h), np.sin(h))))))

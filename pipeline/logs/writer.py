@@ -17,7 +17,7 @@ import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
 
-from pipeline.logs.records import Sink
+from pipeline.logs.records import Sink, StepBlock
 
 __all__ = ["SWITCH_INTERVAL_S", "SinkThread", "switch_interval"]
 
@@ -133,12 +133,14 @@ class SinkThread:
             self._starting = True
         self._jobs.put((job, True))
 
-    def each(self, call: Callable[[Sink], None]) -> None:
-        """Submit ``call(sink)`` for every started sink, in order."""
+    def blocks(self, make: Callable[[], StepBlock]) -> None:
+        """Submit a block: ``make()`` builds it in the writer thread, then every started sink's
+        ``on_steps`` writes it."""
 
         def job() -> None:
+            block = make()
             for sink in self.started:
-                call(sink)
+                sink.on_steps(block)
 
         self.submit(job)
 
