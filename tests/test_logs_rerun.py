@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,7 @@ from pipeline.logs.records import place
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
-from pipeline.logs.rerun_sink import RERUN_VERSION, SERIES, RerunSink, check_rerun_version  # noqa: E402
+from pipeline.logs.rerun_sink import COLORS, RERUN_VERSION, SERIES, RerunSink, check_rerun_version  # noqa: E402
 
 N_STEPS = 153
 K = 10
@@ -132,6 +133,16 @@ def test_recording_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, fl
     assert np.abs(pos[:, 1] + origin - res.xy).max() < 1e-3
     time_col = t.column("time").to_pylist()
     assert (time_col[1] - time_col[0]).total_seconds() == pytest.approx(0.05) and time_col[0].year >= 2025
+
+    # the estimated path: one segment per block, each from the end of the one before, ending at the estimate
+    names = sorted((e for e in ents if e.startswith("/world/view/estimate/path/")), key=lambda e: int(e.rsplit("/", 1)[1]))
+    segs = [np.array(table(store, e).column(f"{e}:LineStrips2D:strips").to_pylist()[0][0]) for e in names]
+    np.testing.assert_allclose(segs[0][0], [0.0, 0.0], atol=1e-6)  # the start, in the local frame
+    for a, b in itertools.pairwise(segs):
+        np.testing.assert_array_equal(b[0], a[-1])
+    np.testing.assert_allclose(segs[-1][-1] + origin, res.xy[-1], rtol=0, atol=1e-3)
+    colors = table(store, names[0]).column(f"{names[0]}:LineStrips2D:colors").to_pylist()[0]
+    assert colors == [int.from_bytes(bytes([*COLORS["estimate"], 255]), "big")]
 
     run = static_text(store, "/run")
     assert "**status**: ok" in run and "origin (x, y)" in run and "multi" in run

@@ -27,6 +27,7 @@ decode them without any generated code):
 
 from __future__ import annotations
 
+import functools
 import struct
 from typing import Any
 
@@ -147,6 +148,7 @@ def packed(number: int, arr: np.ndarray, dtype: str) -> bytes:
     return field_bytes(number, np.ascontiguousarray(arr, dtype=dtype).tobytes())
 
 
+@functools.lru_cache(maxsize=8)
 def _record_dtype(k: int) -> np.dtype[Any]:
     """Packed layout of one sub-message of ``k`` double fields: tag, length, (tag, value) * k."""
     names, formats = ["tag", "len"], ["u1", "u1"]

@@ -17,7 +17,7 @@ import pyarrow as pa
 import rerun as rr
 from rerun.chunk import Chunk
 
-__all__ = ["FLOAT_CHANNELS", "blobs", "chunk", "column", "image_formats", "scalars", "strings", "vectors"]
+__all__ = ["FLOAT_CHANNELS", "blobs", "chunk", "column", "image_formats", "scalars", "strings", "strips", "vectors"]
 
 
 def _type(batch: Any) -> pa.DataType:
@@ -26,9 +26,19 @@ def _type(batch: Any) -> pa.DataType:
 
 _VEC = {2: _type(rr.components.Position2DBatch([[0.0, 0.0]])), 3: _type(rr.components.Translation3DBatch([[0.0] * 3]))}
 _BLOB = _type(rr.components.ImageBufferBatch([b"\0"]))
+_STRIP = _type(rr.components.LineStrip2DBatch([[[0.0, 0.0], [1.0, 1.0]]]))
 #: Rerun's channel datatype name of each numpy float type of an image.
 FLOAT_CHANNELS = {np.dtype(np.float16): "F16", np.dtype(np.float32): "F32"}
-_FORMATS: dict[tuple[int, int, str], pa.Array] = {}
+
+
+def _channel_code(name: str) -> int:
+    fmt = rr.components.ImageFormat(width=1, height=1, channel_datatype=name)  # type: ignore[arg-type]
+    return int(rr.components.ImageFormatBatch([fmt]).as_arrow_array().field("channel_datatype")[0].as_py())
+
+
+_CHANNEL_CODES = {name: _channel_code(name) for name in FLOAT_CHANNELS.values()}
+_FORMAT_TYPE = _type(rr.components.ImageFormatBatch([rr.components.ImageFormat(width=1, height=1,
+                                                                             channel_datatype="F32")]))
 
 
 class _Batch:
@@ -85,14 +95,20 @@ def blobs(arrays: Sequence[np.ndarray], dtype: Any) -> pa.Array:
 
 def image_formats(shapes: Sequence[tuple[int, int]], dtype: Any) -> pa.Array:
     """``ImageFormat`` of single-channel images of ``(rows, cols)`` shapes and float ``dtype``."""
-    ch = FLOAT_CHANNELS[np.dtype(dtype)]
-    keys = [(cols, rows, ch) for rows, cols in shapes]
-    for key in set(keys) - set(_FORMATS):
-        fmt = rr.components.ImageFormat(width=key[0], height=key[1], channel_datatype=key[2])  # type: ignore[arg-type]
-        _FORMATS[key] = rr.components.ImageFormatBatch([fmt]).as_arrow_array()
-    if len(set(keys)) == 1:
-        return _FORMATS[keys[0]].take(pa.array(np.zeros(len(keys), np.int32)))
-    return pa.concat_arrays([_FORMATS[key] for key in keys])
+    code = _CHANNEL_CODES[FLOAT_CHANNELS[np.dtype(dtype)]]
+    hw = np.asarray(shapes, dtype=np.uint32).reshape(-1, 2)
+    n = hw.shape[0]
+    none = pa.nulls(n, pa.uint8())
+    children = [pa.array(hw[:, 1]), pa.array(hw[:, 0]), none, none, pa.array(np.full(n, code, np.uint8))]
+    return pa.StructArray.from_arrays(children, fields=list(_FORMAT_TYPE))
+
+
+def strips(points: Sequence[np.ndarray]) -> pa.Array:
+    """2-D line strips (``LineStrips2D:strips``), one per element."""
+    offsets = np.zeros(len(points) + 1, np.int32)
+    np.cumsum([len(p) for p in points], out=offsets[1:])
+    inner = vectors(np.concatenate(points) if points else np.zeros((0, 2), np.float32))
+    return pa.ListArray.from_arrays(pa.array(offsets), inner, type=_STRIP)
 
 
 def chunk(entity: str, indexes: Sequence[rr.TimeColumn], columns: Sequence[rr.ComponentColumn]) -> Chunk:

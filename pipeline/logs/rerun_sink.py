@@ -77,6 +77,8 @@ __doc__ = (__doc__ or "").replace("|RERUN_VERSION|", RERUN_VERSION)
 #: Colours readable on Rerun's dark theme.
 COLORS = {"truth": [110, 200, 255], "estimate": [255, 140, 30], "outline": [150, 150, 150],
           "switch": [255, 220, 60], "wrap": [235, 80, 200], "heading_error": [240, 90, 90]}
+#: Colour, width (px) and draw order of each segment of the estimated path (one row each).
+_PATH_STYLE = tuple(rr.LineStrips2D.columns(colors=[COLORS["estimate"]], radii=[-1.5], draw_order=[20.0]))
 #: The y-flip on every ``.../view`` entity (north up in Rerun's +y-down 2-D views).
 FLIP = [1.0, -1.0, 1.0]
 _COLORMAP: Literal["viridis"] = "viridis"
@@ -92,7 +94,8 @@ _SERIES_COLORS = ([230, 230, 230], COLORS["estimate"], COLORS["truth"], COLORS["
 _D = {"positions": rr.Points2D.descriptor_positions(), "scalars": rr.Scalars.descriptor_scalars(),
       "text": rr.TextLog.descriptor_text(), "level": rr.TextLog.descriptor_level(),
       "buffer": rr.DepthImage.descriptor_buffer(), "format": rr.DepthImage.descriptor_format(),
-      "translation": rr.Transform3D.descriptor_translation(), "vectors": rr.Arrows2D.descriptor_vectors()}
+      "translation": rr.Transform3D.descriptor_translation(), "vectors": rr.Arrows2D.descriptor_vectors(),
+      "strips": rr.LineStrips2D.descriptor_strips()}
 
 
 def _bounds(lo: float, hi: float, margin: float = 0.06) -> list[float]:
@@ -284,8 +287,7 @@ class RerunSink:
         self._path = [seg[-1:]]
         last = int(b.steps[-1])
         self._put(f"/world/view/estimate/path/{self._segments}", self._idx(np.array([last], np.int64)),
-                  *rr.LineStrips2D.columns(strips=[seg], colors=[COLORS["estimate"]], radii=[-1.5],
-                                           draw_order=[20.0]))
+                  rc.column(_D["strips"], rc.strips([seg])), *_PATH_STYLE)
         self._segments += 1
         if b.snapshots:
             self._snapshots(b.snapshots)
