@@ -31,6 +31,9 @@ from pipeline.logs.writer import SinkThread, switch_interval
 
 __all__ = ["MCAP_NAME", "RRD_NAME", "signals_deferred", "take_snapshot", "track_with_logs", "window_size"]
 
+#: Steps of a run's last block: it is written while nothing else is left to do, so it is kept
+#: short (the block before it is written while it is tracked).
+TAIL_STEPS = 64
 MCAP_NAME = "run.mcap"
 RRD_NAME = "run.rrd"
 _SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -379,15 +382,18 @@ class _LoggedRun:
             by_rate = self.recorded or not settings.snapshots  # else one snapshot interval per call
             while lo < total:
                 size = _segment_length(settings, rate, self.recorded)
+                last_but_one = False
                 if by_rate:  # fill the block up to BLOCK_STEPS poses not yet handed over
                     size = max(1, min(size, BLOCK_STEPS - (stream.n_poses - stream.sent_poses)))
+                    if lo + size >= total and total - lo > 2 * TAIL_STEPS:  # end on a short block
+                        size, last_but_one = total - lo - TAIL_STEPS, True
                 hi = min(lo + size, total)
                 t0 = time.perf_counter()
                 self._block(lo, hi)
                 rate = (hi - lo) / max(time.perf_counter() - t0, 1e-9)
                 lo = hi
                 writer.check()
-                if stream.due(FLUSH_SECONDS / 2 if by_rate else FLUSH_SECONDS):
+                if last_but_one or stream.due(FLUSH_SECONDS / 2 if by_rate else FLUSH_SECONDS):
                     self.deliver()
                 elif writer.is_started:
                     self._show()
