@@ -1,12 +1,14 @@
 """Cost of the run logs on KITTI 00 (multiscale tracker): time against logging off, file sizes.
 
-Usage: ``python bench/bench_logging.py [--repeats 7] [--snapshot-every 10]``.
+Usage: ``python bench/bench_logging.py [--repeats 11] [--snapshot-every 10]``.
 
 The measure is the tracker loop with logs over the tracker alone (``tracker.run`` on the
 whole drive), snapshot every 10 steps: ``full`` (MCAP + ``.rrd``, activity snapshots) and
 ``light`` (MCAP + ``.rrd``, no activity). Each case is timed ``--repeats`` times, the cases
 interleaved, and the best time is kept (a shared 2-core machine; the median is printed too).
-The process CPU time (all threads, e.g. Rerun's writer) is reported beside the wall time.
+The sinks write in their own thread while the tracker tracks, so the wall time counts what
+the second core hides; the process CPU time (all threads: the writer, Rerun's encoder) is
+reported beside it as ``cpu ratio``.
 Writes ``outputs/bench/logging.json`` and merges ``logging_overhead_full``,
 ``logging_overhead_light`` and the file sizes into ``outputs/bench/bench.json`` (other keys
 are kept).
@@ -103,7 +105,7 @@ def merge_bench(keys: dict[str, Any]) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=11)
     ap.add_argument("--snapshot-every", type=int, default=10)
     args = ap.parse_args()
     if not KITTI.is_file():

@@ -17,17 +17,20 @@ from east. The logged coordinates are the true ones (local frame ``map``, metres
 * ``/world/view/truth/path`` (static), ``/world/view/estimate/path/<j>`` (the estimated path,
   one segment per block, from the block's last step on), ``/world/view/position`` (truth and
   estimate, per step), ``/world/view/start``.
-* ``/activity/scale<k>/view/bump`` - ``DepthImage`` of sheet ``k`` cropped to the bump's box
-  (zero outside it), placed by its ``Transform3D`` translation (column, row of the crop);
-  ``.../view/sheet`` outlines the ``N x N`` sheet; ``.../view/colorbar`` the colour scale with
-  its value range. Snapshots only (``full``).
-* ``/hd_ring/view/polar`` - the ring as a closed curve, radius ``1 + 0.5 * a / max(a)`` at
-  angle ``i * 360 / n`` degrees; ``/hd_ring/view/reference`` the unit circle and compass
-  marks; ``/hd_ring/view/heading`` the estimated heading. ``/activity/ring`` - the exact ring
+* ``/activity/scale<k>/view/bump`` - ``DepthImage`` of sheet ``k``: the bump's support box
+  (zero outside it), placed by its ``Transform3D`` translation (column, row of the box). The
+  sheet is a torus: a box across the sheet's edge is drawn running over that edge (its cell
+  ``(i, j)`` is sheet cell ``((row + i) mod N, (column + j) mod N)``). ``.../view/sheet``
+  outlines the ``N x N`` sheet; ``.../view/colorbar`` the colour scale with its value range.
+  Snapshots only (``full``).
+* ``/hd_ring/view/polar`` - the ring's polar curve, radius ``1 + 0.5 * a / max(a)`` at angle
+  ``i * 360 / n`` degrees, where the ring is active (and one neuron either side; elsewhere it
+  is the reference circle); ``/hd_ring/view/reference`` the unit circle and compass marks;
+  ``/hd_ring/view/heading`` the estimated heading. ``/activity/ring`` - the exact ring
   activity (``DepthImage`` 1 x n). Snapshots only.
-* ``/metrics/error`` (m), ``/heading/{estimate,truth}`` and ``/heading/error`` (deg),
-  ``/scale/index``, ``/scale/switch`` and ``/scale/wrap`` (marks at scale switches and
-  wraparounds), ``/odometry/v`` (m/step), ``/odometry/w`` (rad/step), ``/events`` (text).
+* ``/series`` - per step: position error (m), estimated and true heading, heading error
+  (deg), moving sheet, ``v`` (m/step), ``w`` (rad/step) (:data:`SERIES`); ``/marks`` - the
+  sheet index at scale switches and wraparounds; ``/events`` (text).
 Each block is sent as it arrives and the stream is flushed to the file at least every
 :data:`FLUSH_EVERY_S` seconds, so a killed run loses little (``python -m pipeline.logs
 repair`` completes the file).
