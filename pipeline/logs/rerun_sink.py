@@ -225,22 +225,22 @@ class RerunSink:
     def _static_sheets(self, rec: rr.RecordingStream, meta: RunMeta) -> None:
         n, hi = meta.size, _range(meta)
         bar = np.linspace(0.0, hi, 64, dtype=np.float32).reshape(64, 1)
+        shade = {"colormap": _COLORMAP, "depth_range": [0.0, hi], "meter": 1.0}
+        parts = {  # the same for every sheet: built once
+            "": [rr.Transform3D(scale=FLIP)],
+            "/sheet": [rr.Boxes2D(mins=[[0.0, 0.0]], sizes=[[n, n]], colors=[COLORS["outline"]], radii=[-1.0])],
+            "/bump": [rr.DepthImage.from_fields(**shade, draw_order=-5.0)],
+            "/colorbar": [rr.DepthImage(bar, **shade),
+                          rr.Transform3D(translation=[n + 3.0, 0.0, 0.0], scale=[4.0, n / 64.0, 1.0])],
+            "/labels": [rr.Points2D([[n + 9.0, 1.0], [n + 9.0, n - 1.0]], radii=[0.0], labels=["0", f"{hi:.3g}"],
+                                    colors=[[220, 220, 220]])],
+            # the sheet's zero colour: one zero pixel, stretched over the sheet
+            "/background": [rr.DepthImage(np.zeros((1, 1), np.float32), **shade, draw_order=-30.0),
+                            rr.Transform3D(scale=[n, n, 1.0])],
+        }
         for k in range(len(meta.scales)):
-            base = f"/activity/scale{k}/view"
-            rec.log(base, rr.Transform3D(scale=FLIP), static=True)
-            rec.log(f"{base}/sheet", rr.Boxes2D(mins=[[0.0, 0.0]], sizes=[[n, n]], colors=[COLORS["outline"]],
-                                                radii=[-1.0]), static=True)
-            rec.log(f"{base}/bump", rr.DepthImage.from_fields(colormap=_COLORMAP, depth_range=[0.0, hi], meter=1.0,
-                                                              draw_order=-5.0), static=True)
-            rec.log(f"{base}/colorbar", rr.DepthImage(bar, colormap=_COLORMAP, depth_range=[0.0, hi], meter=1.0),
-                    static=True)
-            rec.log(f"{base}/colorbar", rr.Transform3D(translation=[n + 3.0, 0.0, 0.0], scale=[4.0, n / 64.0, 1.0]),
-                    static=True)
-            rec.log(f"{base}/labels", rr.Points2D([[n + 9.0, 1.0], [n + 9.0, n - 1.0]], radii=[0.0],
-                                                  labels=["0", f"{hi:.3g}"], colors=[[220, 220, 220]]), static=True)
-            rec.log(f"{base}/background", rr.DepthImage(np.zeros((n, n), np.float32), colormap=_COLORMAP,
-                                                        depth_range=[0.0, hi], meter=1.0, draw_order=-30.0),
-                    static=True)
+            for path, (first, *extra) in parts.items():
+                rec.log(f"/activity/scale{k}/view{path}", first, *extra, static=True)
         theta = np.linspace(0.0, 2.0 * math.pi, 361)
         rec.log("/hd_ring/view", rr.Transform3D(scale=FLIP), static=True)
         rec.log("/hd_ring/view/reference", rr.LineStrips2D([np.column_stack((np.cos(theta), np.sin(theta)))],
