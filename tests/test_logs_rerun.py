@@ -111,8 +111,15 @@ def test_recording_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, fl
             np.testing.assert_array_equal(got, cap.maps[steps[row]][k].astype(dtype).astype(np.float64))
     assert edge > 0  # some bump crossed its sheet's edge: drawn as its window, across the edge
     ring = table(store, "/activity/ring")
-    buf = ring.column("/activity/ring:DepthImage:buffer")[4].as_py()[0]
-    np.testing.assert_array_equal(np.frombuffer(bytes(buf), np.float32), cap.rings[steps[4]].astype(np.float32))
+    for row in range(len(steps)):  # the active run, at its first neuron, wrapping around the ring
+        buf = ring.column("/activity/ring:DepthImage:buffer")[row].as_py()[0]
+        start = int(ring.column("/activity/ring:Transform3D:translation")[row].as_py()[0][0])
+        want = cap.rings[steps[row]].astype(np.float32)
+        got = np.zeros_like(want)
+        values = np.frombuffer(bytes(buf), np.float32)
+        got[(start + np.arange(values.size)) % want.size] = values
+        np.testing.assert_array_equal(got, want)
+        assert values.size < want.size
 
     t = table(store, "/series")
     assert t.column("step").to_pylist() == list(range(N_STEPS + 1))
@@ -228,3 +235,22 @@ def test_mcap_opens_in_rerun_with_images(tracker: Tracker, drive: Drive, tmp_pat
         kinds.setdefault(str(chunk.entity_path), set()).update(n.split(":")[0] for n in names if ":" in n)
     assert "Image" in kinds["/activity/scale0"] and "Transform3D" in kinds["/tf"]
     assert "InstancePoses3D" in kinds["/path/estimate"]
+
+
+def test_ring_windows_wrap_around_the_ring() -> None:
+    """The ring's active run is cut at its first neuron, across neuron 0 too; a ring that is not
+    one run is kept whole."""
+    from pipeline.logs.rerun_sink import _ring_windows
+
+    rings = np.zeros((3, 12), np.float32)
+    rings[0, [10, 11, 0, 1]] = [1, 2, 3, 4]  # across neuron 0
+    rings[1, [4, 5]] = [5, 6]
+    rings[2, [1, 7]] = [7, 8]  # two runs
+    start, window = _ring_windows(rings)
+    assert start.tolist() == [10, 4, 0] and window.shape == (3, 1, 12)
+    for i in range(3):
+        got = np.zeros(12, np.float32)
+        got[(start[i] + np.arange(12)) % 12] = window[i, 0]
+        np.testing.assert_array_equal(got, rings[i])
+    start, window = _ring_windows(rings[:2])
+    assert window.shape == (2, 1, 4) and window[0, 0].tolist() == [1, 2, 3, 4]

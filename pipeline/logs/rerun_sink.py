@@ -27,7 +27,8 @@ from east. The logged coordinates are the true ones (local frame ``map``, metres
   ``i * 360 / n`` degrees, where the ring is active (and one neuron either side; elsewhere it
   is the reference circle); ``/hd_ring/view/reference`` the unit circle and compass marks;
   ``/hd_ring/view/heading`` the estimated heading. ``/activity/ring`` - the exact ring
-  activity (``DepthImage`` 1 x n). Snapshots only.
+  activity where it is active (``DepthImage`` 1 x W at its first neuron, the translation's
+  x; it wraps around the ring). Snapshots only.
 * ``/series`` - per step: position error (m), estimated and true heading, heading error
   (deg), moving sheet, ``v`` (m/step), ``w`` (rad/step) (:data:`SERIES`); ``/marks`` - the
   sheet index at scale switches and wraparounds; ``/events`` (text).
@@ -99,6 +100,21 @@ _D = {"positions": rr.Points2D.descriptor_positions(), "scalars": rr.Scalars.des
       "buffer": rr.DepthImage.descriptor_buffer(), "format": rr.DepthImage.descriptor_format(),
       "translation": rr.Transform3D.descriptor_translation(), "vectors": rr.Arrows2D.descriptor_vectors(),
       "strips": rr.LineStrips2D.descriptor_strips()}
+
+
+def _ring_windows(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per snapshot (row of ``rings``, shape ``(m, n)``), the first neuron of the ring's active
+    run and the run's values as ``(m, 1, W)`` windows (``W`` = the longest run; a window wraps
+    around the ring: value ``j`` is neuron ``(start + j) mod n``). A ring that is not one run
+    of active neurons is given whole."""
+    m, n = rings.shape
+    active = rings > 0
+    starts = active & ~np.roll(active, 1, axis=1)
+    one_run = starts.sum(axis=1) == 1
+    start = np.where(one_run, np.argmax(starts, axis=1), 0)
+    width = int(np.where(one_run, active.sum(axis=1), n).max()) if m else 0
+    cells = (start[:, None] + np.arange(width)) % n
+    return start, rings[np.arange(m)[:, None], cells].reshape(m, 1, width)
 
 
 def _bounds(lo: float, hi: float, margin: float = 0.06) -> list[float]:
@@ -254,7 +270,6 @@ class RerunSink:
         rec.log("/hd_ring/view/heading", rr.Arrows2D.from_fields(colors=[COLORS["estimate"]], radii=[-1.5]),
                 static=True)
         rec.log("/activity/ring", rr.DepthImage.from_fields(
-            format=rr.components.ImageFormat(width=meta.ring_neurons, height=1, channel_datatype="F32"),
             colormap=_COLORMAP, depth_range=[0.0, float(meta.extra.get("ring_peak") or 1.0) * 1.25], meter=1.0),
             static=True)
 
@@ -325,7 +340,10 @@ class RerunSink:
                       rc.column(_D["format"], rc.image_formats([a.shape for _, _, a in crops], self.dtype)),
                       rc.column(_D["translation"], rc.vectors(corners)))
         rings = np.stack([s.ring for s in snaps]).astype(np.float32)
-        self._put("/activity/ring", idx, rc.column(_D["buffer"], rc.blobs(list(rings), np.float32)))
+        start, window = _ring_windows(rings)
+        self._put("/activity/ring", idx, rc.column(_D["buffer"], rc.blobs(list(window), np.float32)),
+                  rc.column(_D["format"], rc.image_formats([window.shape[1:]] * len(snaps), np.float32)),
+                  rc.column(_D["translation"], rc.vectors(np.column_stack((start, np.zeros((len(snaps), 2)))))))
         n = rings.shape[1]
         theta = np.arange(n) * (2.0 * math.pi / n)
         peak = rings.max(axis=1, keepdims=True)
