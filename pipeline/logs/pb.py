@@ -158,17 +158,26 @@ def _record_dtype(k: int) -> np.dtype[Any]:
     return np.dtype({"names": names, "formats": formats})
 
 
+@functools.lru_cache(maxsize=32)
+def _record_template(field: int, tags: tuple[int, ...], n: int) -> np.ndarray:
+    """``n`` records of :func:`_fixed_records` with their tags and lengths set (values zero)."""
+    k = len(tags)
+    assert field < 16 and 9 * k < 128
+    rec = np.zeros(n, dtype=_record_dtype(k))
+    rec["tag"] = field << 3 | 2
+    rec["len"] = 9 * k
+    for i, t in enumerate(tags):
+        rec[f"t{i}"] = t << 3 | 1
+    rec.flags.writeable = False
+    return rec
+
+
 def _fixed_records(field: int, tags: list[int], values: np.ndarray) -> bytes:
     """``len(values)`` sub-messages of ``len(tags)`` doubles each, as repeated field ``field``."""
     n, k = values.shape
-    assert k == len(tags) and field < 16
-    body = 9 * k
-    assert body < 128
-    rec = np.zeros(n, dtype=_record_dtype(k))
-    rec["tag"] = field << 3 | 2
-    rec["len"] = body
-    for i, t in enumerate(tags):
-        rec[f"t{i}"] = t << 3 | 1
+    assert k == len(tags)
+    rec = _record_template(field, tuple(tags), n).copy()
+    for i in range(k):
         rec[f"v{i}"] = values[:, i]
     return rec.tobytes()
 
