@@ -142,7 +142,8 @@ def test_recording_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, fl
     assert (time_col[1] - time_col[0]).total_seconds() == pytest.approx(0.05) and time_col[0].year >= 2025
 
     # the estimated path: one segment per block, each from the end of the one before, ending at the estimate
-    names = sorted((e for e in ents if e.startswith("/world/view/estimate/path/")), key=lambda e: int(e.rsplit("/", 1)[1]))
+    names = sorted((e for e in ents if e.startswith("/world/view/estimate/path/")),
+                   key=lambda e: int(e.rsplit("/", 1)[1]))
     segs = [np.array(table(store, e).column(f"{e}:LineStrips2D:strips").to_pylist()[0][0]) for e in names]
     np.testing.assert_allclose(segs[0][0], [0.0, 0.0], atol=1e-6)  # the start, in the local frame
     for a, b in itertools.pairwise(segs):
