@@ -41,7 +41,11 @@ def _record(out: Path, level: str = "full") -> Path:
 def _drawn(reader: Any, parent: str, xy: np.ndarray) -> np.ndarray:
     """Screen coordinates (x right, y down) of points logged under ``parent``'s transform."""
     scale = np.array(static_value(reader, parent, "Transform3D:scale")[0][:2])
-    return xy * scale  # Rerun's 2-D views draw +y downwards: drawn y is the screen's y
+    try:
+        shift = np.array(static_value(reader, parent, "Transform3D:translation")[0][:2])
+    except AssertionError:  # no translation logged
+        shift = np.zeros(2)
+    return xy * scale + shift  # Rerun's 2-D views draw +y downwards: drawn y is the screen's y
 
 
 def test_trajectory_and_sheets_are_north_up_east_right(tmp_path: Path) -> None:
@@ -52,8 +56,9 @@ def test_trajectory_and_sheets_are_north_up_east_right(tmp_path: Path) -> None:
                    .to_pylist())[:, 1]  # the estimate
     screen = _drawn(reader, "/world/view", pos)
     north, east = screen[LEG] - screen[0], screen[-1] - screen[LEG]
-    assert north[1] < -0.9 * LEG and abs(north[0]) < 0.1 * LEG  # first leg: straight up the screen
-    assert east[0] > 0.9 * LEG and abs(east[1]) < 0.1 * LEG  # second leg: to the right
+    assert north[1] < 0 and abs(north[0]) < 0.1 * abs(north[1])  # first leg: straight up the screen
+    assert east[0] > 0 and abs(east[1]) < 0.1 * east[0]  # second leg: to the right
+    assert abs(north[1]) == pytest.approx(east[0], rel=0.1)  # one scale on both axes (the legs are as long)
 
     # at 1 m/step sheet 1 (1 m/neuron) moves: its bump goes up 20 neurons, then right 20
     t = table(store, "/activity/scale1/view/bump")

@@ -11,8 +11,10 @@ else the run's start, plus ``step * dt``).
 Rerun draws 2-D views with +y downwards and ignores a transform on a view's own origin, so
 every 2-D view has its content under a child entity ``.../view`` that carries a static y-flip
 (``Transform3D(scale=[1, -1, 1])``): north is up, east right, headings counter-clockwise
-from east. The logged coordinates are the true ones (local frame ``map``, metres, origin in
-``/run``).
+from east. ``/world/view``'s transform also scales and shifts the drive into the trajectory
+view's fixed frame (:func:`world_transform`), so the default layout, stored in every file,
+is the same for all drives of a model and is built once per process (:func:`layout_file`).
+The logged coordinates are the true ones (local frame ``map``, metres, origin in ``/run``).
 
 * ``/world/view/truth/path`` (static), ``/world/view/estimate/path/<j>`` (the estimated path,
   one segment per block, from the block's last step on), ``/world/view/position`` (truth and
@@ -44,9 +46,10 @@ from __future__ import annotations
 
 import json
 import math
+import tempfile
 import time
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import rerun as rr
@@ -78,6 +81,8 @@ def check_rerun_version(found: str) -> None:
 check_rerun_version(rr.__version__)
 __doc__ = (__doc__ or "").replace("|RERUN_VERSION|", RERUN_VERSION)
 
+#: Application id of the recordings (and of their default layout).
+APPLICATION_ID = "mcan"
 #: Colours readable on Rerun's dark theme.
 COLORS = {"truth": [110, 200, 255], "estimate": [255, 140, 30], "outline": [150, 150, 150],
           "switch": [255, 220, 60], "wrap": [235, 80, 200], "heading_error": [240, 90, 90]}
@@ -117,17 +122,54 @@ def _ring_windows(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return start, rings[np.arange(m)[:, None], cells].reshape(m, 1, width)
 
 
-def _bounds(lo: float, hi: float, margin: float = 0.06) -> list[float]:
-    pad = max(margin * (hi - lo), 1.0)
-    return [lo - pad, hi + pad]
+#: The trajectory view shows the frame ``[-W/2, W/2] x [-H/2, H/2]`` (plus a margin), ``W : H``
+#: about the view's shape in the default layout (``full``: half the window's width; ``light``:
+#: all of it). Each drive is fitted into it by the transform of ``/world/view``
+#: (:func:`world_transform`), so the default layout is the same for every drive of a model
+#: and is built once per process.
+TRAJECTORY_FRAME = {"full": (1900.0, 1000.0), "light": (3800.0, 1000.0)}
+_MARGIN = 0.06
 
 
-def blueprint(meta: RunMeta, extent: tuple[float, float, float, float] | None = None) -> rrb.Blueprint:
-    """Default layout. ``extent`` = (xmin, xmax, ymin, ymax) of the truth path (local frame)."""
-    bounds = None
-    if extent is not None:
-        x0, x1, y0, y1 = extent
-        bounds = rrb.VisualBounds2D(x_range=_bounds(x0, x1), y_range=_bounds(-y1, -y0))  # drawn y = -y
+def _frame(meta: RunMeta) -> tuple[float, float]:
+    return TRAJECTORY_FRAME["full" if meta.settings.snapshots else "light"]
+
+
+def world_transform(meta: RunMeta, extent: tuple[float, float, float, float]) -> rr.Transform3D:
+    """The transform of ``/world/view``: the y-flip (north up), and the scale and shift that fit
+    ``extent`` = (xmin, xmax, ymin, ymax) of the drive (local frame, m) into the trajectory
+    frame (:data:`TRAJECTORY_FRAME`), aspect kept. The logged coordinates stay in metres."""
+    x0, x1, y0, y1 = extent
+    w, h = _frame(meta)
+    s = min(w / max(x1 - x0, 1.0), h / max(y1 - y0, 1.0))
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    return rr.Transform3D(translation=[-s * cx, s * cy, 0.0], scale=[s, -s, 1.0])  # drawn = (s(x-cx), -s(y-cy))
+
+
+def _layout_key(meta: RunMeta) -> tuple[Any, ...]:
+    """What the default layout depends on (the same for every drive of a model)."""
+    return meta.settings.snapshots, meta.size, tuple(meta.scales), round(_range(meta), 12)
+
+
+_LAYOUTS: dict[tuple[Any, ...], bytes] = {}
+
+
+def layout_file(meta: RunMeta) -> bytes:
+    """The default layout of ``meta``'s model as the bytes of a ``.rbl`` blueprint file, built
+    once per process and model (:func:`_layout_key`)."""
+    key = _layout_key(meta)
+    if key not in _LAYOUTS:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "layout.rbl"
+            blueprint(meta).save(APPLICATION_ID, path)
+            _LAYOUTS[key] = path.read_bytes()
+    return _LAYOUTS[key]
+
+
+def blueprint(meta: RunMeta) -> rrb.Blueprint:
+    """Default layout (the trajectory view shows the frame of :data:`TRAJECTORY_FRAME`)."""
+    w, h = (0.5 * (1.0 + 2.0 * _MARGIN) * v for v in _frame(meta))
+    bounds = rrb.VisualBounds2D(x_range=[-w, w], y_range=[-h, h])
     traj = rrb.Spatial2DView(origin="/world", name="trajectory, north up: truth (blue) vs estimate (orange)",
                              visual_bounds=bounds)
     def plot(name: str, show: tuple[str, ...], legend: bool = False) -> rrb.TimeSeriesView:
@@ -215,15 +257,16 @@ class RerunSink:
         ox, oy = meta.origin
         tx, ty = drive.x - ox, drive.y - oy
         extent = (float(tx.min()), float(tx.max()), float(ty.min()), float(ty.max()))
-        rec = rr.RecordingStream("mcan", recording_id=meta.recording_id)
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=meta.recording_id)
         self._rec = rec
-        rec.save(self.path, default_blueprint=blueprint(meta, extent))
+        rec.save(self.path)
+        rec.log_file_from_contents(file_path="layout.rbl", file_contents=layout_file(meta))  # the default layout
         rec.set_log_time_enabled(False)
         rec.send_recording_name(f"MCAN {meta.model} {meta.drive_name}")
         rec.send_recording_start_time_nanos(int(meta.time_origin_ns))
         rec.log("/run", rr.TextDocument(run_document(meta, {"status": "running"}), media_type=rr.MediaType.MARKDOWN),
                 static=True)
-        rec.log("/world/view", rr.Transform3D(scale=FLIP), static=True)
+        rec.log("/world/view", world_transform(meta, extent), static=True)
         rec.log("/world/view/truth/path", rr.LineStrips2D([np.column_stack((tx, ty)).astype(np.float32)],
                                                          colors=[COLORS["truth"]], radii=[-4.0], draw_order=10.0),
                 static=True)
