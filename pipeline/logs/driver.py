@@ -33,7 +33,7 @@ __all__ = ["MCAP_NAME", "RRD_NAME", "signals_deferred", "take_snapshot", "track_
 
 #: Steps of a run's last block: it is written while nothing else is left to do, so it is kept
 #: short (the block before it is written while it is tracked).
-TAIL_STEPS = 64
+TAIL_STEPS = 128
 MCAP_NAME = "run.mcap"
 RRD_NAME = "run.rrd"
 _SIGNALS = (signal.SIGINT, signal.SIGTERM)
