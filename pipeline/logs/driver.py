@@ -396,9 +396,8 @@ class _LoggedRun:
                 if last_but_one or stream.due(FLUSH_SECONDS / 2 if by_rate else FLUSH_SECONDS):
                     self.deliver()
                 elif writer.is_started:
-                    self._show()
-            self.deliver()
-            self.result = stream.result()
+                    self.show()
+            self.result = stream.result()  # the last block is written by _close, sink by sink side by side
             return self.result
         except BaseException as exc:
             self.error = exc
@@ -432,7 +431,7 @@ class _LoggedRun:
         if rec.error is not None:
             raise rec.error
 
-    def _show(self) -> None:
+    def show(self) -> None:
         """Call ``on_snapshot`` of every started sink that has one on the pending snapshots
         (after waiting for the sinks to start); a sink's error cuts the run at that
         snapshot's step. Without such a sink the snapshots just join the next block."""
@@ -463,33 +462,70 @@ class _LoggedRun:
         writer = self.writer
         assert writer is not None
         with signals_deferred():  # a Ctrl-C while waiting for the writer lands after the hand-over
-            self._show()
+            self.show()
             make = self.stream.next_block()
             if make is not None:
                 writer.blocks(make)
 
 
 def _close(writer: SinkThread, run: _LoggedRun) -> None:
-    """Hand over what is left (after an error), let the writer finish and finish every started
-    sink; a sink's late error fails the run, other problems while closing are reported."""
+    """Let the writer finish, then write what is left and finish every started sink, each in a
+    thread of its own (side by side); a sink's late error fails the run, other problems while
+    closing are reported."""
     error, problems = run.error, []
-    if error is not None:
+    raised_here = False
+    block: StepBlock | None = None
+    with signals_deferred():
+        writer.stop()  # the block in flight is written (its builder keeps the event state: build the last after it)
         try:
-            run.deliver()
+            run.show()  # a sink's error at a snapshot ends the run there, also in the last block
+        except BaseException as exc:
+            if error is None:
+                error, raised_here = exc, True
+                run.error, run.result = exc, run.stream.result()
+            else:
+                problems.append(exc)
+        try:
+            make = run.stream.next_block()
+            block = make() if make is not None else None
         except BaseException as exc:
             problems.append(exc)
-    with signals_deferred():
-        writer.stop()
-    late = writer.error if writer.error is not None and writer.error is not error else None
+        late = writer.error if writer.error is not None and writer.error is not error else None
+        last = block if writer.error is None else None  # after a sink's error, nothing more is written
+        problems += _finish_side_by_side(writer.started, last, run.result, error if error is not None else late)
     if late is not None and late not in problems:
         problems.insert(0, late)
-    for sink in writer.started:
-        try:
-            with signals_deferred():
-                sink.on_finish(run.result, error if error is not None else late)
-        except BaseException as exc:  # keep closing the others; report below
-            problems.append(exc)
     if problems and error is None:
         raise problems[0]
     if problems:  # the run's own error propagates; say what else went wrong
         print(f"logs: {len(problems)} problem(s) while closing after {error!r}: {problems[0]!r}", file=sys.stderr)
+    if raised_here:  # the run itself returned: its error is raised here
+        assert error is not None
+        raise error
+
+
+def _finish_side_by_side(sinks: Sequence[Sink], block: StepBlock | None, result: TrackResult | None,
+                         error: BaseException | None) -> list[BaseException]:
+    """Each sink writes ``block`` (if any) and finishes its file, in a thread per sink; returns
+    what they raised. A sink whose last block fails is finished with that error."""
+    problems: list[BaseException] = []
+
+    def finish(sink: Sink) -> None:
+        own = error
+        try:
+            if block is not None and len(block):
+                sink.on_steps(block)
+        except BaseException as exc:  # keep finishing the file; reported by the caller
+            problems.append(exc)
+            own = own if own is not None else exc
+        try:
+            sink.on_finish(result, own)
+        except BaseException as exc:  # reported by the caller
+            problems.append(exc)
+
+    threads = [threading.Thread(target=finish, args=(sink,), name="mcan-logs-finish") for sink in sinks]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return problems
