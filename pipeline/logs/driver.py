@@ -80,15 +80,6 @@ def window_size(tracker: Tracker) -> int:
     return int(min(tracker.config.size, max(16, 2 * ext)))
 
 
-def _corner(s0: int, ln: int, n: int, window: int) -> int:
-    """First cell of the window along one axis for a support of ``ln`` cells from ``s0``: centred
-    on it and kept inside the sheet, or (a support across the edge) centred on it on the torus
-    (as the tracker's compiled loop cuts it)."""
-    if s0 + ln <= n:
-        return min(max(s0 - (window - ln) // 2, 0), n - window)
-    return (s0 - (window - ln) // 2) % n
-
-
 def _support(window: NDArray[np.float32], r: int, c: int, box: Sequence[int], n: int,
              ) -> tuple[int, int, NDArray[np.float32]]:
     """The part of a ``window`` cut at ``(r, c)`` that covers the support ``box`` = ``(row0,
@@ -100,23 +91,21 @@ def _support(window: NDArray[np.float32], r: int, c: int, box: Sequence[int], n:
 
 def take_snapshot(tracker: Tracker, step: int, origin: tuple[float, float], window: int) -> Snapshot:
     """The exact activity of every network: per sheet the bump's support box, cut on the torus
-    from a ``window x window`` window (the whole sheet when the bump is wider than the window)."""
+    (the whole sheet when the bump is wider than ``window``), as :func:`recorded_snapshots`
+    gives it from the tracker's in-loop record."""
     sheets: NDArray[np.float64] | None = getattr(tracker, "_sheets", None)
     boxes: NDArray[np.int64] | None = getattr(tracker, "_bbs", None)
     if sheets is None or boxes is None:  # no support boxes kept: find them
         sheets = tracker.sheet_activity
         boxes = np.array([_box(a) for a in sheets])
     n = sheets.shape[1]
-    span = np.arange(window)
     crops = []
     for k, (r0, nr, c0, nc) in enumerate(np.asarray(boxes).tolist()):  # plain ints: numpy is slow on 4 numbers
         if nr > window or nc > window:
             crops.append((0, 0, sheets[k].astype(np.float32)))
-            continue
-        r, c = _corner(r0, nr, n, window), _corner(c0, nc, n, window)
-        cut = sheets[k, r : r + window, c : c + window] if r + window <= n and c + window <= n else \
-            sheets[k][np.ix_((r + span) % n, (c + span) % n)]
-        crops.append(_support(cut.astype(np.float32), r, c, (r0, nr, c0, nc), n))
+        else:  # the support box, on the torus
+            rows, cols = (r0 + np.arange(nr)) % n, (c0 + np.arange(nc)) % n
+            crops.append((r0 % n, c0 % n, sheets[k][np.ix_(rows, cols)].astype(np.float32)))
     ring = tracker.ring_activity.astype(np.float32)
     pose = tracker.pose
     return Snapshot(step, tuple(crops), ring, n, pose.x - origin[0], pose.y - origin[1], pose.heading)
@@ -174,6 +163,11 @@ class _Recorded:
 
     def snapshots(self) -> list[Snapshot]:
         return recorded_snapshots(self.activity, self.result, self.first_step, self.origin, self.size)
+
+
+def _expand(items: Sequence[Snapshot | _Recorded]) -> list[Snapshot]:
+    """The snapshots of ``items``, in order (recorded ones turned into :class:`Snapshot` s)."""
+    return [s for item in items for s in (item.snapshots() if isinstance(item, _Recorded) else (item,))]
 
 
 class _Stream:
@@ -249,7 +243,7 @@ class _Stream:
         sc[first:], wr[first:] = scale, wraps
         tx, ty, th = d.x[lo:hi], d.y[lo:hi], d.heading[lo:hi]
         events = self._events(steps[first:], scale, wraps)
-        shots = [s for item in snaps for s in (item.snapshots() if isinstance(item, _Recorded) else (item,))]
+        shots = _expand(snaps)
         return StepBlock(steps, v, w, x - ox, y - oy, h, tx - ox, ty - oy, th, sc, np.hypot(x - tx, y - ty),
                          wrap_angle(h - th), wr, tuple(s for s in shots if s.step < hi), events)
 
@@ -443,7 +437,7 @@ class _LoggedRun:
             return
         writer.wait_started()
         writer.check()
-        snaps = [s for item in items for s in (item.snapshots() if isinstance(item, _Recorded) else (item,))]
+        snaps = _expand(items)
         for snap in snaps:
             if stream.stop_at is not None and snap.step > stream.stop_at:
                 break

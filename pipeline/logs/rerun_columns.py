@@ -3,7 +3,7 @@
 Rerun's archetype ``columns()`` helpers validate and convert every argument in Python, which
 for a block of a run costs more than the tracking it describes. The columns here carry the
 same components (the descriptors and Arrow types are Rerun's own, read from the SDK once)
-and go through the public :class:`rerun.ComponentColumn` / :class:`rerun.chunk.Chunk` API;
+and go through the public :class:`rerun.ComponentColumn` API (chunks: :class:`rerun.chunk.Chunk`);
 the tests read every one of them back with Rerun's reader.
 """
 
@@ -15,9 +15,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import rerun as rr
-from rerun.chunk import Chunk
 
-__all__ = ["FLOAT_CHANNELS", "blobs", "chunk", "column", "image_formats", "scalars", "strings", "strips", "vectors"]
+__all__ = ["FLOAT_CHANNELS", "blobs", "column", "image_formats", "scalars", "strings", "strips", "vectors"]
 
 
 def _type(batch: Any) -> pa.DataType:
@@ -109,8 +108,3 @@ def strips(points: Sequence[np.ndarray]) -> pa.Array:
     np.cumsum([len(p) for p in points], out=offsets[1:])
     inner = vectors(np.concatenate(points) if points else np.zeros((0, 2), np.float32))
     return pa.ListArray.from_arrays(pa.array(offsets), inner, type=_STRIP)
-
-
-def chunk(entity: str, indexes: Sequence[rr.TimeColumn], columns: Sequence[rr.ComponentColumn]) -> Chunk:
-    """A chunk of ``entity`` (no indexes: static)."""
-    return Chunk.from_columns(entity, indexes, columns)

@@ -324,7 +324,7 @@ class RerunSink:
 
     def _put(self, entity: str, indexes: list[rr.TimeColumn], *columns: rr.ComponentColumn) -> None:
         """Queue the columns of one entity as a chunk; :meth:`on_steps` sends the block's chunks."""
-        self._chunks.append(rc.chunk(entity, indexes, columns))
+        self._chunks.append(Chunk.from_columns(entity, indexes, columns))
 
     def on_steps(self, block: StepBlock) -> None:
         rec, meta = self._rec, self._meta

@@ -1,7 +1,7 @@
 """The sinks' own thread: the tracker tracks the next block while the last one is written.
 
 The tracker's compiled loop releases the GIL (``nogil``), so on a machine with a core to
-spare the writing costs little wall time. At most one job is in flight: :meth:`SinkThread.submit`
+spare the writing costs little wall time. At most one block is in flight: :meth:`SinkThread.submit`
 waits until the previous block is written, so the files are never more than the block being
 written and the block being tracked behind. A sink's error stops the writing (later jobs are
 skipped) and is raised in the caller's thread by the next :meth:`~SinkThread.submit` or
