@@ -13,15 +13,22 @@ network's operating range. Higher is better; 0 is perfect.
 
 A genome whose network collapses (:class:`~mcan.errors.NetworkCollapseError`, while settling or
 while tracking) or that is not a valid configuration (:class:`~mcan.errors.ConfigError`, e.g.
-an excitation kernel larger than the sheet) scores :data:`COLLAPSED` (``-inf``): it ranks
-last and is counted by the GA as collapsed.
+an excitation kernel larger than the sheet, or a ring that cannot follow ``max_turn``) scores
+:data:`COLLAPSED` (``-inf``): it ranks last and is counted by the GA as collapsed.
+:func:`evaluate_genome` returns the reason beside the score, so a caller can say why a
+generation collapsed.
+
+The ring fitness runs the ring beside one small sheet of fixed parameters
+(:data:`RING_FITNESS_SHEET`): a tracker needs a sheet, but at ``v = 0`` it never moves, so its
+parameters must not be those being tuned elsewhere (a wide tuned sheet covers a 16 x 16 sheet
+and would refuse every ring).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -36,7 +43,10 @@ FloatArray = NDArray[np.float64]
 __all__ = [
     "COLLAPSED",
     "RING_FITNESS_CONFIG",
+    "RING_FITNESS_SHEET",
+    "Evaluation",
     "draw_velocities",
+    "evaluate_genome",
     "genome_fitness",
     "params_from_genome",
     "ring_fitness",
@@ -46,8 +56,25 @@ __all__ = [
 #: Fitness of a genome whose network collapses or whose parameters are invalid.
 COLLAPSED = -math.inf
 
+#: Parameters of the one small sheet beside the ring in the ring fitness (it never moves there).
+RING_FITNESS_SHEET = DEFAULT_SHEET
 #: Tracker used for the ring fitness: the real 360-neuron ring with one small, cheap sheet.
-RING_FITNESS_CONFIG = TrackerConfig(scales=(1.0,), size=16, sheet=DEFAULT_SHEET, ring=DEFAULT_RING)
+RING_FITNESS_CONFIG = TrackerConfig(scales=(1.0,), size=16, sheet=RING_FITNESS_SHEET, ring=DEFAULT_RING)
+
+
+class Evaluation(NamedTuple):
+    """A genome's fitness and, for a collapsed or refused genome, why.
+
+    Attributes
+    ----------
+    fitness:
+        ``-SAD`` (rad for the ring, m for the sheets), or :data:`COLLAPSED`.
+    refusal:
+        ``None`` for a finite fitness; else the error message that refused the genome.
+    """
+
+    fitness: float
+    refusal: str | None = None
 
 
 def draw_velocities(
@@ -123,16 +150,23 @@ def ring_fitness(
     float
         ``-sum_t |wrap(heading_est[t] - heading_true[t])|`` (rad), or :data:`COLLAPSED`.
     """
+    return _ring(params, w, config).fitness
+
+
+def _ring(params: NetworkParams, w: ArrayLike, config: TrackerConfig | None) -> Evaluation:
     wa = np.asarray(w, dtype=np.float64)
     v = np.zeros_like(wa)
     try:
         cfg = (config or RING_FITNESS_CONFIG).with_params(ring=params)
         res = Tracker(cfg).run(v, wa)
-    except (NetworkCollapseError, ConfigError):
-        return COLLAPSED
+    except (NetworkCollapseError, ConfigError) as exc:
+        return Evaluation(COLLAPSED, str(exc))
     _, _, h = integrate(v, wa)
-    sad = float(np.sum(np.abs(wrap_angle(res.heading - h))))
-    return -sad if math.isfinite(sad) else COLLAPSED
+    return _finite(float(np.sum(np.abs(wrap_angle(res.heading - h)))))
+
+
+def _finite(sad: float) -> Evaluation:
+    return Evaluation(-sad) if math.isfinite(sad) else Evaluation(COLLAPSED, f"the error sum is not finite ({sad})")
 
 
 def sheet_fitness(
@@ -163,18 +197,20 @@ def sheet_fitness(
         ``-sum_t (|x_est - x_true| + |y_est - y_true|)`` (m) against
         :func:`mcan.drive.integrate`, or :data:`COLLAPSED`.
     """
+    return _sheet(sheet_params, ring_params, v, w, config).fitness
+
+
+def _sheet(sheet_params: NetworkParams, ring_params: NetworkParams, v: ArrayLike, w: ArrayLike,
+           config: TrackerConfig | None) -> Evaluation:
     va = np.asarray(v, dtype=np.float64)
     wa = np.asarray(w, dtype=np.float64)
     try:
-        cfg = (config or TrackerConfig.multiscale()).with_params(
-            sheet=sheet_params, ring=ring_params
-        )
+        cfg = (config or TrackerConfig.multiscale()).with_params(sheet=sheet_params, ring=ring_params)
         res = Tracker(cfg).run(va, wa)
-    except (NetworkCollapseError, ConfigError):
-        return COLLAPSED
+    except (NetworkCollapseError, ConfigError) as exc:
+        return Evaluation(COLLAPSED, str(exc))
     x, y, _ = integrate(va, wa)
-    sad = float(np.sum(np.abs(res.x - x) + np.abs(res.y - y)))
-    return -sad if math.isfinite(sad) else COLLAPSED
+    return _finite(float(np.sum(np.abs(res.x - x) + np.abs(res.y - y))))
 
 
 def genome_fitness(
@@ -186,7 +222,20 @@ def genome_fitness(
     w: ArrayLike,
     config: TrackerConfig,
 ) -> float:
-    """Fitness f(P_i) of one genome (Algorithm 1, line 3), the unit of work the GA hands out.
+    """Fitness f(P_i) of one genome (Algorithm 1, line 3); :func:`evaluate_genome` without the reason."""
+    return evaluate_genome(target, genome, base, ring, v, w, config).fitness
+
+
+def evaluate_genome(
+    target: str,
+    genome: Mapping[str, Any],
+    base: NetworkParams,
+    ring: NetworkParams,
+    v: ArrayLike,
+    w: ArrayLike,
+    config: TrackerConfig,
+) -> Evaluation:
+    """Fitness f(P_i) of one genome and, if it collapsed, why: the unit of work the GA hands out.
 
     Parameters
     ----------
@@ -206,15 +255,15 @@ def genome_fitness(
 
     Returns
     -------
-    float
-        ``-SAD``, or :data:`COLLAPSED` for a collapsing or invalid genome.
+    Evaluation
+        ``-SAD``, or :data:`COLLAPSED` with the message that refused the genome.
     """
     try:
         params = params_from_genome(genome, base)
-    except ConfigError:
-        return COLLAPSED
+    except ConfigError as exc:
+        return Evaluation(COLLAPSED, str(exc))
     if target == "ring":
-        return ring_fitness(params, w, config=config)
+        return _ring(params, w, config)
     if target == "sheet":
-        return sheet_fitness(params, ring, v, w, config=config)
+        return _sheet(params, ring, v, w, config)
     raise ConfigError(f"fitness target must be 'ring' or 'sheet', got {target!r}")

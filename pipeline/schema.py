@@ -194,6 +194,7 @@ class GAConf(GASettings):
     """
 
     steps: int = 300  # steps of every fitness drive
+    redraw: bool = False  # fresh fitness drives every generation (default: one drive per network, every generation)
     ring_w_max: float = math.pi  # rad/step, ring fitness: w ~ U(-ring_w_max, ring_w_max)
     sheet_v_range: list[float] = field(default_factory=lambda: [0.0, 20.0])  # m/step
     sheet_w_max: float = 0.1  # rad/step

@@ -114,9 +114,10 @@ def check_trackers(cfg: Config) -> None:
     A network whose bump collapses while settling, does not come to rest, does not move or
     cannot follow ``model.max_turn`` is a :class:`ConfigError` naming ``network.sheet`` or
     ``network.ring`` (and the parameter file), before any stage runs. Only for the ``track``
-    stage with ``model.dynamics=mcan``.
+    stage with ``model.dynamics=mcan``, and not when the ``tune`` stage runs first: then track
+    uses the tuned networks, and :func:`pipeline.tune.check_ga` checks what the tuning keeps fixed.
     """
-    if "track" not in cfg.stages or cfg.model.dynamics != "mcan" or not cfg.model.trackers:
+    if "track" not in cfg.stages or "tune" in cfg.stages or cfg.model.dynamics != "mcan" or not cfg.model.trackers:
         return
     net = network_conf(Path(cfg.network.file)) if cfg.network.file else cfg.network
     source = f" (from {cfg.network.file})" if cfg.network.file else ""

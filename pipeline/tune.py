@@ -27,10 +27,20 @@ Seeds
 -----
 Everything derives from ``seed`` through :class:`numpy.random.SeedSequence`:
 ``SeedSequence(seed).spawn(4)`` gives the streams ``[ring GA, ring draws, sheet GA, sheet
-draws]``; generation ``g`` of a target draws its velocities from
-``default_rng(draws.spawn(g + 1)[g])``, so every genome of a generation sees the same
-velocities, every generation sees fresh ones, and a resumed run sees exactly the draws of an
-uninterrupted one.
+draws]``. The fitness drive of a network is drawn once, from ``default_rng(draws.spawn(1)[0])``,
+and every genome of every generation is scored on it, so fitnesses are comparable across
+generations and, with elitism, the best fitness never gets worse. With ``ga.redraw=true``
+generation ``g`` draws fresh velocities from ``default_rng(draws.spawn(g + 1)[g])`` instead.
+A resumed run sees exactly the draws of an uninterrupted one.
+
+Refusals
+--------
+Before the first generation, :func:`check_ga` builds the parts of the fitness trackers that no
+gene changes (the ring fitness's small sheet, the sheets' architecture, and the fixed ring when
+only the sheets are tuned) and refuses a setting that cannot work. During the run, a
+generation in which every genome collapses or is refused stops the stage with a
+:class:`GACollapseError` naming the most common refusal and the genes tuned; no tuned file is
+written.
 
 Parallelism
 -----------
@@ -48,10 +58,12 @@ import json
 import logging
 import math
 import os
+import re
 import shlex
 import sys
 import time
-from collections.abc import Mapping
+from collections import Counter
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -59,10 +71,10 @@ from typing import Any, Literal
 import numpy as np
 
 from mcan.errors import ConfigError
-from mcan.fitness import draw_velocities, genome_fitness, params_from_genome
+from mcan.fitness import RING_FITNESS_SHEET, Evaluation, draw_velocities, evaluate_genome, params_from_genome
 from mcan.ga import BatchFitness, GAState, GeneSpec, Genome, genes_from_dicts, run_ga
 from mcan.params import NetworkParams
-from mcan.tracker import TrackerConfig
+from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET, Tracker, TrackerConfig
 from pipeline.common import network_conf, network_params
 from pipeline.compute import map_tasks
 from pipeline.files import load_network_yaml, network_yaml_text, write_network_yaml, write_text_atomic
@@ -70,6 +82,7 @@ from pipeline.schema import Config, TrackerSpec
 
 __all__ = [
     "TARGETS",
+    "GACollapseError",
     "check_ga",
     "load_network_yaml",
     "network_yaml_text",
@@ -84,7 +97,11 @@ Net = Literal["ring", "sheet"]
 #: The networks each ``ga.target`` tunes, in order (the sheets' fitness uses the tuned ring).
 TARGETS: dict[str, tuple[Net, ...]] = {"ring": ("ring",), "sheet": ("sheet",), "both": ("ring", "sheet")}
 _STREAMS = {"ring": (0, 1), "sheet": (2, 3)}  # SeedSequence(seed).spawn(4) indices: (GA, draws)
-CHECKPOINT_VERSION = 2
+CHECKPOINT_VERSION = 3
+
+
+class GACollapseError(ConfigError):
+    """Every genome of a generation collapsed or was refused: the GA cannot select parents."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -118,13 +135,18 @@ def _genes(cfg: Config, net: Net) -> tuple[GeneSpec, ...]:
 
 
 def _fitness_config(cfg: Config, net: Net, sheet: NetworkParams, ring: NetworkParams) -> TrackerConfig:
-    """Tracker of a fitness: the ring with one cheap sheet, or the sheets' architecture."""
+    """Tracker of a fitness: the ring with one cheap sheet of fixed parameters, or the sheets' architecture.
+
+    Both ask the ring to follow ``model.max_turn``, as the trackers of the track stage do, so a
+    tuned ring is never refused there.
+    """
     if net == "ring":
         return TrackerConfig(scales=(1.0,), size=cfg.ga.ring_sheet_size, ring_neurons=cfg.model.ring_neurons,
-                             sheet=sheet, ring=ring)
+                             sheet=RING_FITNESS_SHEET, ring=ring, max_turn=cfg.model.max_turn)
     spec = _architecture(cfg)
     return TrackerConfig(scales=tuple(spec.scales), size=spec.size, ring_neurons=cfg.model.ring_neurons,
-                         sheet=sheet, ring=ring, max_speed=max(cfg.ga.sheet_v_range[1], 1e-6))
+                         sheet=sheet, ring=ring, max_speed=max(cfg.ga.sheet_v_range[1], 1e-6),
+                         max_turn=cfg.model.max_turn)
 
 
 def _settings_record(cfg: Config) -> dict[str, Any]:
@@ -158,17 +180,41 @@ def check_ga(cfg: Config) -> None:
     vr = list(ga.sheet_v_range)
     if len(vr) != 2 or not all(math.isfinite(x) for x in vr) or not 0 <= vr[0] <= vr[1]:
         raise ConfigError(f"ga.sheet_v_range={vr}: give [low, high] m/step with 0 <= low <= high")
+    for key, val in (("ga.ring_w_max", ga.ring_w_max), ("ga.sheet_w_max", ga.sheet_w_max)):
+        if val > cfg.model.max_turn:
+            raise ConfigError(f"{key}={val!r}: larger than model.max_turn={cfg.model.max_turn!r} rad/step, so "
+                              "every fitness drive would be refused by the tracker's envelope")
     for net in TARGETS[ga.target]:
         _genes(cfg, net)
     if "tune" not in cfg.stages:
         return
+    _check_fitness_trackers(cfg)
+
+
+def _check_fitness_trackers(cfg: Config) -> None:
+    """Build what no gene changes in the fitness trackers; refuse a GA that cannot work.
+
+    * the ring fitness: its one small sheet (:data:`mcan.fitness.RING_FITNESS_SHEET` at
+      ``ga.ring_sheet_size``), beside a known-good ring;
+    * the sheet fitness: the sheets' architecture (``model.trackers.multi``, speeds up to
+      ``ga.sheet_v_range``) with known-good sheets, and the fixed ring of the base network
+      when only the sheets are tuned (``ga.target=sheet``).
+    """
+    nets = TARGETS[cfg.ga.target]
     sheet, ring = _base(cfg)
-    for net in TARGETS[ga.target]:
-        key = "ga.ring_sheet_size" if net == "ring" else "model.trackers"
+    probes: list[tuple[str, Net, NetworkParams, NetworkParams]] = []
+    if "ring" in nets:
+        probes.append((f"ga.ring_sheet_size={cfg.ga.ring_sheet_size}", "ring", sheet, DEFAULT_RING))
+    if "sheet" in nets:
+        probes.append(("model.trackers.multi / ga.sheet_v_range", "sheet", DEFAULT_SHEET,
+                       ring if "ring" not in nets else DEFAULT_RING))
+    for key, net, sh, rg in probes:
         try:
-            _fitness_config(cfg, net, sheet, ring)
+            Tracker(_fitness_config(cfg, net, sh, rg))
         except ConfigError as exc:
-            raise ConfigError(f"{key} (tune, {net} fitness): {exc}") from exc
+            if net == "sheet" and "ring" not in nets and str(exc).startswith("ring network"):
+                key = "network.ring (held fixed with ga.target=sheet; tune it too with ga.target=both)"
+            raise ConfigError(f"{key}: the {net} fitness tracker cannot be built: {exc}") from exc
 
 
 # --------------------------------------------------------------------------------------------
@@ -186,14 +232,15 @@ class FitnessContext:
     config: TrackerConfig
 
 
-def fitness_task(ctx: FitnessContext, genome: Genome) -> float:
-    """One task: the fitness of one genome on the generation's draws."""
-    return genome_fitness(ctx.target, genome, ctx.base, ctx.ring, ctx.v, ctx.w, ctx.config)
+def fitness_task(ctx: FitnessContext, genome: Genome) -> Evaluation:
+    """One task: the fitness of one genome on the generation's draws, and why it collapsed."""
+    return evaluate_genome(ctx.target, genome, ctx.base, ctx.ring, ctx.v, ctx.w, ctx.config)
 
 
 def _draws(cfg: Config, net: Net, generation: int) -> tuple[np.ndarray, np.ndarray]:
     """The velocities of one generation (the same for every genome; see the module notes)."""
-    ss = np.random.SeedSequence(cfg.seed).spawn(4)[_STREAMS[net][1]].spawn(generation + 1)[generation]
+    g = generation if cfg.ga.redraw else 0
+    ss = np.random.SeedSequence(cfg.seed).spawn(4)[_STREAMS[net][1]].spawn(g + 1)[g]
     rng = np.random.default_rng(ss)
     if net == "ring":
         return draw_velocities(rng, cfg.ga.steps, v_range=(0.0, 0.0), w_max=cfg.ga.ring_w_max)
@@ -209,9 +256,34 @@ def _population_fitness(cfg: Config, net: Net, sheet: NetworkParams, ring: Netwo
     def batch(genomes: list[Genome], generation: int) -> list[float]:
         v, w = _draws(cfg, net, generation)
         ctx = FitnessContext(target=net, base=base, ring=ring, v=v, w=w, config=config)
-        return map_tasks(cfg.compute, fitness_task, ctx, genomes)
+        evals = map_tasks(cfg.compute, fitness_task, ctx, genomes)
+        if all(e.refusal is not None for e in evals):
+            raise GACollapseError(_collapse_message(cfg, net, generation, base, evals))
+        return [e.fitness for e in evals]
 
     return batch
+
+
+def _refusal_kind(message: str) -> str:
+    """A refusal without its numbers and parameter list, so that refusals of one kind count together."""
+    reason = message.split("): ", 1)[-1] if message.startswith(("ring network (", "sheet network (")) else message
+    return re.sub(r"[-+]?(\d+\.?\d*|\.\d+)(e[-+]?\d+)?", "#", reason)
+
+
+def _collapse_message(cfg: Config, net: Net, generation: int, base: NetworkParams,
+                      evals: Sequence[Evaluation]) -> str:
+    """One line: the generation, the most common refusal (with an example), the genes and what to change."""
+    kinds = Counter(_refusal_kind(e.refusal or "") for e in evals)
+    kind, count = kinds.most_common(1)[0]
+    example = next(e.refusal for e in evals if _refusal_kind(e.refusal or "") == kind) or ""
+    example = example.split("): ", 1)[-1] if example.startswith(("ring network (", "sheet network (")) else example
+    genes = _genes(cfg, net)
+    tuned = ", ".join(f"{g.name} in [{g.low:g}, {g.high:g}]" for g in genes)
+    fixed = ", ".join(f"{k}={v:g}" for k, v in base.to_dict().items() if k not in {g.name for g in genes})
+    return (f"tune {net}: every genome of generation {generation + 1} collapsed or was refused "
+            f"({len(evals)} of {len(evals)}); most common ({count}): {example}; genes {tuned}"
+            f"{f' (base network.{net}: {fixed})' if fixed else ''}: widen ga.{net}_genes (ga=wide) or choose "
+            "another network= base")
 
 
 # --------------------------------------------------------------------------------------------

@@ -5,6 +5,8 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,18 +25,37 @@ from mcan.ga import (
     select_parents,
 )
 from mcan.params import NetworkParams
-from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET, TrackerConfig
-from pipeline.schema import ComputeConf, Config, GAConf, GeneConf, ModelConf, TrackerSpec
-from pipeline.tune import check_ga, load_network_yaml, run_tune
+from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET, Tracker, TrackerConfig
+from pipeline.schema import ComputeConf, Config, GAConf, GeneConf, ModelConf, NetworkConf, ParamsConf, TrackerSpec
+from pipeline.tune import GACollapseError, check_ga, load_network_yaml, run_tune
 
 GENES = (*PAPER_GENES, GeneSpec("iterations", "int", 1, 4, 1.0))
+ROOT = Path(__file__).resolve().parents[1]
 
-def tiny(*, seed: int = 0, n_jobs: int = 1, **ga: object) -> Config:
-    """A tiny tuning problem: one 32 x 32 sheet, 120 ring neurons, 40 steps, 8 genomes x 3 generations."""
+SHIPPED = load_network_yaml(ROOT / "conf" / "network" / "tuned.yaml")
+
+
+def tiny(*, seed: int = 0, n_jobs: int = 1, base: str = "tuned", **ga: object) -> Config:
+    """A tiny tuning problem: one 32 x 32 sheet, 120 ring neurons, 40 steps, 8 genomes x 3 generations,
+    on a shipped network preset as the base (``conf/network/<base>.yaml``)."""
     settings = {"population": 8, "generations": 3, "steps": 40, "sheet_v_range": [0.0, 1.0], **ga}
     return Config(ga=GAConf(**settings),  # type: ignore[arg-type]
                   model=ModelConf(trackers={"multi": TrackerSpec(scales=[1.0], size=32)}, ring_neurons=120),
+                  network=NetworkConf(file=str(ROOT / "conf" / "network" / f"{base}.yaml")),
                   compute=ComputeConf(n_jobs=n_jobs), seed=seed, stages=["tune"])
+
+
+def assert_a_real_tuning(res: dict) -> None:
+    """The GA did its job: no generation entirely collapsed, every best finite, the last
+    generation's best better than the first's, and the result builds a tracker."""
+    assert res["completed"]
+    for t in ("ring", "sheet"):
+        hist = res["history"][t]
+        assert all(h["n_collapsed"] < h["n_evaluated"] for h in hist), [h["n_collapsed"] for h in hist]
+        best = [h["best"] for h in hist]
+        assert all(math.isfinite(b) for b in best), best
+        assert best[-1] > best[0], best
+        assert all(y >= x for x, y in itertools.pairwise(best)), best  # one fitness drive: elitism keeps the best
 
 
 def test_mutation_changes_every_gene_type_and_respects_ranges() -> None:
@@ -84,7 +105,7 @@ def test_gene_and_settings_validation() -> None:
         ({"ring_w_max": -1.0}, r"ga.ring_w_max=-1.0"),
         ({"ring_genes": []}, r"ga.ring_genes: at least one gene"),
         ({"sheet_genes": [GeneConf(name="wings")]}, r"ga.sheet_genes: gene name='wings'"),
-        ({"ring_sheet_size": 4}, r"ga.ring_sheet_size .*size must be an integer in \[8"),
+        ({"ring_sheet_size": 4}, r"ga.ring_sheet_size=4: .*size must be an integer in \[8"),
     ],
 )
 def test_ga_settings_are_checked_naming_key_and_value(change: dict, message: str) -> None:
@@ -157,9 +178,11 @@ def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     return {"out": out, "res": run_tune(tiny(), out, command="test")}
 
 
-def test_tiny_tuning_run_keeps_or_improves_and_writes_outputs(tiny_run: dict) -> None:
+def test_tiny_tuning_run_improves_and_writes_outputs(tiny_run: dict) -> None:
     res, out = tiny_run["res"], tiny_run["out"]
-    assert res["completed"]
+    assert_a_real_tuning(res)
+    sheet, ring = load_network_yaml(out / "tuned_network.yaml")
+    Tracker(TrackerConfig(scales=(1.0,), size=32, ring_neurons=120, sheet=sheet, ring=ring, max_speed=1.0))
     for t in ("ring", "sheet"):
         hist = res["history"][t]
         assert len(hist) == 3
@@ -195,9 +218,16 @@ def test_elitism_on_fixed_draws_never_gets_worse_and_is_seeded(tmp_path) -> None
     assert a.history == b.history
 
 
+@pytest.mark.parametrize("base", ["default", "authors"])
+def test_every_network_preset_can_be_the_base(base: str, tmp_path: Path) -> None:
+    assert_a_real_tuning(run_tune(tiny(base=base), tmp_path, command="test"))
+
+
 def test_same_seed_same_result_on_two_workers(tiny_run: dict, tmp_path) -> None:  # type: ignore[no-untyped-def]
     res = run_tune(tiny(n_jobs=2), tmp_path, command="test")
     ref = tiny_run["res"]
+    assert_a_real_tuning(ref)
+    assert_a_real_tuning(res)
     assert res["sheet"] == ref["sheet"] and res["ring"] == ref["ring"]
     for t in ("ring", "sheet"):
         assert _strip(res["history"][t]) == _strip(ref["history"][t])
@@ -211,6 +241,8 @@ def test_resume_after_interruption_matches_uninterrupted(tiny_run: dict, tmp_pat
     res = run_tune(tiny(), tmp_path, command="test")
     assert res["completed"] and res["resumed_from"] == {"ring": 1, "sheet": 0}
     ref = tiny_run["res"]
+    assert_a_real_tuning(ref)
+    assert_a_real_tuning(res)
     assert res["sheet"] == ref["sheet"] and res["ring"] == ref["ring"]
     for t in ("ring", "sheet"):
         assert _strip(res["history"][t]) == _strip(ref["history"][t])
@@ -220,17 +252,48 @@ def test_resume_after_interruption_matches_uninterrupted(tiny_run: dict, tmp_pat
 
 
 def test_collapsing_genomes_are_counted(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    # phi up to the paper's 5e-3 with wide kernels collapses many random genomes
+    # phi up to the paper's 5e-3 with wide kernels collapses some random genomes (3 of 8 here)
     genes = [
-        GeneConf(name="activation_radius", kind="int", low=6, high=10, sigma=1.0),
-        GeneConf(name="excitation_radius", kind="int", low=8, high=10, sigma=1.0),
-        GeneConf(name="phi", kind="float", low=3e-3, high=5e-3, sigma=5e-4),
+        GeneConf(name="activation_radius", kind="int", low=1, high=10, sigma=1.0),
+        GeneConf(name="excitation_radius", kind="int", low=1, high=10, sigma=1.0),
+        GeneConf(name="phi", kind="float", low=1e-3, high=5e-3, sigma=5e-4),
     ]
-    res = run_tune(tiny(generations=1, sheet_genes=genes, target="sheet"), tmp_path, command="test")
+    res = run_tune(tiny(generations=1, sheet_genes=genes, target="sheet", base="default"), tmp_path, command="test")
     h = res["history"]["sheet"][0]
-    assert h["n_collapsed"] > 0 and h["n_evaluated"] == 8
+    assert 0 < h["n_collapsed"] < h["n_evaluated"] == 8
+    assert math.isfinite(h["best"]) and math.isfinite(h["mean"])  # the collapsed ones are left out of the mean
     rows = (tmp_path / "ga_history.csv").read_text().splitlines()
     assert rows[1].split(",")[5] == str(h["n_collapsed"])
+
+
+def test_a_generation_that_entirely_collapses_stops_the_run_saying_why(tmp_path: Path) -> None:
+    # every ring genome has gamma <= 0.01: the bump barely moves, so every ring is refused
+    genes = [GeneConf(name="gamma", kind="float", low=0.0, high=0.01, sigma=0.001)]
+    with pytest.raises(GACollapseError) as info:
+        run_tune(tiny(ring_genes=genes), tmp_path, command="test")
+    msg = str(info.value)
+    assert "\n" not in msg
+    assert "every genome of generation 1 collapsed or was refused (8 of 8)" in msg
+    assert re.search(r"most common \(\d\): the bump (barely moves|does not move)", msg) and "gamma in [0, 0.01]" in msg
+    assert "ga.ring_genes" in msg and "(base network.ring: activation_radius=9" in msg
+    assert not (tmp_path / "tuned_network.yaml").exists()
+
+
+def test_what_no_gene_changes_is_built_before_the_first_generation(tmp_path: Path) -> None:
+    # the ring fitness's small sheet must hold a bump: at 8 x 8 the fixed sheet covers it all
+    with pytest.raises(ConfigError, match=r"ga\.ring_sheet_size=8: the ring fitness tracker cannot be built: .*no bump"):
+        check_ga(tiny(ring_sheet_size=8))
+    # tuning only the sheets keeps the base ring, which must follow model.max_turn
+    slow_ring = tiny(target="sheet")
+    slow_ring.network = NetworkConf(ring=ParamsConf(activation_radius=9, excitation_radius=1, gamma=0.2, phi=3e-3,
+                                                    iterations=1))
+    with pytest.raises(ConfigError, match=r"network\.ring \(held fixed with ga\.target=sheet.*max_turn"):
+        check_ga(slow_ring)
+    with pytest.raises(ConfigError, match=r"ga\.ring_w_max=3\.0: larger than model\.max_turn=1\.0"):
+        cfg = tiny(ring_w_max=3.0)
+        cfg.model.max_turn = 1.0
+        check_ga(cfg)
+    assert not list(tmp_path.iterdir())
 
 
 def test_bad_target_is_an_error(tmp_path) -> None:  # type: ignore[no-untyped-def]
