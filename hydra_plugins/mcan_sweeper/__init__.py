@@ -1,0 +1,1 @@
+"""Hydra plugins of this project (Hydra loads sweepers from the ``hydra_plugins`` namespace only)."""
