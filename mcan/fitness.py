@@ -13,7 +13,8 @@ network's operating range. Higher is better; 0 is perfect.
 
 A genome whose network collapses (:class:`~mcan.errors.NetworkCollapseError`, while settling or
 while tracking) or that is not a valid configuration (:class:`~mcan.errors.ConfigError`, e.g.
-an excitation kernel larger than the sheet, or a ring that cannot follow ``max_turn``) scores
+an excitation kernel larger than the sheet, or a ring that cannot follow ``max_turn``), or whose
+sheets cannot follow the fitness drive's speeds (:class:`~mcan.tracker.InputRangeError`), scores
 :data:`COLLAPSED` (``-inf``): it ranks last and is counted by the GA as collapsed.
 :func:`evaluate_genome` returns the reason beside the score, so a caller can say why a
 generation collapsed.
@@ -36,7 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from mcan.drive import integrate, wrap_angle
 from mcan.errors import ConfigError, NetworkCollapseError
 from mcan.params import NetworkParams
-from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET, Tracker, TrackerConfig
+from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET, InputRangeError, Tracker, TrackerConfig
 
 FloatArray = NDArray[np.float64]
 
@@ -159,7 +160,7 @@ def _ring(params: NetworkParams, w: ArrayLike, config: TrackerConfig | None) -> 
     try:
         cfg = (config or RING_FITNESS_CONFIG).with_params(ring=params)
         res = Tracker(cfg).run(v, wa)
-    except (NetworkCollapseError, ConfigError) as exc:
+    except (NetworkCollapseError, ConfigError, InputRangeError) as exc:
         return Evaluation(COLLAPSED, str(exc))
     _, _, h = integrate(v, wa)
     return _finite(float(np.sum(np.abs(wrap_angle(res.heading - h)))))
@@ -207,7 +208,7 @@ def _sheet(sheet_params: NetworkParams, ring_params: NetworkParams, v: ArrayLike
     try:
         cfg = (config or TrackerConfig.multiscale()).with_params(sheet=sheet_params, ring=ring_params)
         res = Tracker(cfg).run(va, wa)
-    except (NetworkCollapseError, ConfigError) as exc:
+    except (NetworkCollapseError, ConfigError, InputRangeError) as exc:
         return Evaluation(COLLAPSED, str(exc))
     x, y, _ = integrate(va, wa)
     return _finite(float(np.sum(np.abs(res.x - x) + np.abs(res.y - y))))

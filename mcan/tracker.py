@@ -74,7 +74,9 @@ class TrackerConfig:
         Invert each network's measured motion gain (see :mod:`mcan.calibration`).
     max_speed:
         Largest speed the tracker accepts (m/step); the sheets' gain is measured up to it
-        (with a margin). Faster input is refused (:meth:`Tracker.check_input`).
+        (with a margin). Faster input is refused (:meth:`Tracker.check_input`), and so is
+        input faster than :attr:`representable_speed` (the paper's single-scale baseline:
+        99 m/step; the multiscale tracker: 784 m/step).
     max_turn:
         Largest heading change the tracker accepts (rad/step, at most pi); the ring's gain is
         measured up to it. Odometry derived from poses has heading spikes of up to pi while
@@ -134,6 +136,18 @@ class TrackerConfig:
     def with_params(self, *, sheet: NetworkParams | None = None, ring: NetworkParams | None = None) -> TrackerConfig:
         """A copy with other network parameters."""
         return replace(self, sheet=sheet or self.sheet, ring=ring or self.ring)
+
+    @property
+    def representable_speed(self) -> float:
+        """Fastest speed (m/step) the largest sheet can represent: a shift of ``size / 2 - 1`` neurons.
+
+        The wraparound decoding reads a jump of more than half the sheet as a move the other way
+        (section III-B), so a shift of ``size / 2`` neurons per step is ambiguous; one neuron of
+        margin keeps the decoded bump on the right side of it. A tracker that compensates the
+        gain caps the *commanded* shift there, so its own limit (:attr:`Tracker.speed_limit`)
+        is the displacement that command gives, somewhat lower.
+        """
+        return (self.size / 2 - 1) * self.scales[-1]
 
     @property
     def max_sheet_shift(self) -> float:
@@ -493,9 +507,22 @@ class Tracker:
                 f"ring network ({', '.join(f'{k}={v:g}' for k, v in cfg.ring.to_dict().items())}): it follows turns "
                 f"of at most {ring_turn:.4g} rad/step, less than max_turn = {cfg.max_turn:.4g} rad/step"
             )
-        speed = min(cfg.max_speed, sheet_max * cfg.scales[-1])
-        speed_note = (f"max_speed = {cfg.max_speed:g}" if speed == cfg.max_speed else
-                      f"the sheets follow at most {speed:.6g} m/step; max_speed = {cfg.max_speed:g}")
+        # a command of half the sheet or more reads as a move the other way: cap it (with its displacement)
+        half = cfg.size / 2 - 1
+        table = self.sheet_gain
+        capped = comp and table.valid and float(table.command[-1]) > half
+        rep = float(np.interp(half, table.command, table.displacement)) if capped else sheet_max
+        if not comp:
+            rep = min(rep, half)
+        speed = min(cfg.max_speed, rep * cfg.scales[-1])
+        if speed == cfg.max_speed:
+            speed_note = f"max_speed = {cfg.max_speed:g}"
+        elif rep < sheet_max or (not comp and rep == half):
+            speed_note = (f"the largest sheet, {cfg.size} neurons at {cfg.scales[-1]:g} m, represents at most "
+                          f"{speed:.6g} m/step: a shift of half the sheet decodes as a move the other way; "
+                          f"max_speed = {cfg.max_speed:g}")
+        else:
+            speed_note = f"the sheets follow at most {speed:.6g} m/step; max_speed = {cfg.max_speed:g}"
         return speed, cfg.max_turn, (speed_note, f"max_turn = {cfg.max_turn:.6g}")
 
     def check_input(self, v: ArrayLike, w: ArrayLike, *, what: str = "tracker input",

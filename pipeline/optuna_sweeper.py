@@ -27,6 +27,7 @@ Optuna each job's objective. :class:`StudySweeperImpl`, run by the Hydra sweeper
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -161,10 +162,8 @@ class StudySweeperImpl(OptunaSweeperImpl):
 
     def sweep(self, arguments: list[str]) -> None:
         if self.storage is not None:
-            try:
+            with contextlib.suppress(KeyError):  # KeyError: no such study yet, the sweep creates it
                 mark_stale_trials(optuna.load_study(study_name=self.study_name, storage=self.storage))
-            except KeyError:  # no such study yet: the sweep creates it
-                pass
         try:
             super().sweep(arguments)
         except ValueError:

@@ -103,12 +103,18 @@ def check_model(cfg: Config) -> None:
         _positive(f"model.{key}", getattr(cfg.model, key))
     for name, spec in cfg.model.trackers.items():
         try:
-            TrackerConfig(scales=tuple(spec.scales), size=spec.size, ring_neurons=cfg.model.ring_neurons,
-                          max_speed=cfg.model.max_speed, max_turn=cfg.model.max_turn)
+            tc = TrackerConfig(scales=tuple(spec.scales), size=spec.size, ring_neurons=cfg.model.ring_neurons,
+                               max_speed=cfg.model.max_speed, max_turn=cfg.model.max_turn)
         except ConfigError as exc:
             if "ring_neurons" in str(exc):
                 raise _named("model", {"ring_neurons": cfg.model.ring_neurons}, exc) from exc
+
             raise _named(f"model.trackers.{name}", {"scales": list(spec.scales), "size": spec.size}, exc) from exc
+        if cfg.model.max_speed > tc.representable_speed:
+            raise ConfigError(
+                f"model.max_speed={cfg.model.max_speed!r}: model.trackers.{name} ({spec.size} neurons at "
+                f"{tc.scales[-1]:g} m per neuron) represents at most {tc.representable_speed:g} m/step (a shift of "
+                "half the sheet decodes as a move the other way); lower model.max_speed or use a larger sheet")
     resolve_objective(cfg)
 
 

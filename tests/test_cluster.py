@@ -21,6 +21,7 @@ import pandas as pd
 import pytest
 import yaml
 from hydra import compose, initialize_config_dir
+from outcomes import TINY_BOUND, assert_the_ga_did_its_job, assert_tracked
 
 from pipeline.compute import local_ray_cluster, ray_disconnect
 from pipeline.run import CONF_DIR, run
@@ -68,6 +69,7 @@ def test_track_on_ray_matches_one_process(tmp_path: Path, cluster: str) -> None:
     local = run(cfg_of(*TINY, "compute.n_jobs=1"), tmp_path / "local")
     on_ray = run(cfg_of(*TINY, "compute=ray", f"compute.address={cluster}", "stages=[track,score]",
                         f"input={tmp_path / 'local'}"), tmp_path / "ray")
+    assert_tracked(tmp_path / "local", TINY_BOUND)  # a real result before the two are compared
     assert (tmp_path / "local" / "metrics.csv").read_bytes() == (tmp_path / "ray" / "metrics.csv").read_bytes()
     for f in sorted((tmp_path / "local" / "estimates").rglob("*.parquet")):
         assert (tmp_path / "ray" / f.relative_to(tmp_path / "local")).read_bytes() == f.read_bytes()
@@ -76,11 +78,11 @@ def test_track_on_ray_matches_one_process(tmp_path: Path, cluster: str) -> None:
 
 @pytest.mark.slow
 def test_tune_on_ray_gives_the_local_tuned_network(tmp_path: Path, cluster: str) -> None:
-    tune = [*TINY, "experiment=tune", "ga=small", "ga.population=4", "ga.generations=2", "ga.steps=40",
-            "data.n_drives=1"]
+    tune = [*TINY, "experiment=tune", "ga=small", "ga.steps=40", "data.n_drives=1"]
     run(cfg_of(*tune, "compute=local", "stages=[generate,tune]"), tmp_path / "local")
     run(cfg_of(*tune, "compute=ray", f"compute.address={cluster}", "stages=[tune]", f"input={tmp_path / 'local'}"),
         tmp_path / "ray")
+    assert_the_ga_did_its_job(tmp_path / "local")  # a real result before the two are compared
     a, b = (tmp_path / d / "tune" / "tuned_network.yaml" for d in ("local", "ray"))
     assert a.read_text() == b.read_text()
     info = json.loads((tmp_path / "ray" / "tune" / "ga_settings.json").read_text())

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from outcomes import assert_the_ga_did_its_job, mean_ate
 
 from mcan.tracker import Tracker, TrackerConfig
 from pipeline.files import load_network_yaml
@@ -51,27 +52,6 @@ def pipeline(*args: str, timeout: float = 900) -> subprocess.CompletedProcess[st
 
 def ok(out: subprocess.CompletedProcess[str]) -> None:
     assert out.returncode == 0, (out.stdout[-2000:], out.stderr[-4000:])
-
-
-def mean_ate(run_dir: Path) -> dict[str, float]:
-    """Mean paper ATE/m per model of a run folder (every drive must have been scored ``ok``)."""
-    metrics = pd.read_csv(run_dir / "metrics.csv")
-    assert (metrics.status == "ok").all(), metrics.to_string()
-    return {str(k): float(v) for k, v in metrics.groupby("model").paper_ate_per_m.mean().items()}
-
-
-def history(run_dir: Path) -> pd.DataFrame:
-    return pd.read_csv(run_dir / "tune" / "ga_history.csv")
-
-
-def assert_the_ga_did_its_job(run_dir: Path) -> None:
-    """No generation of either network entirely collapsed; the last generation's best beats the first's."""
-    hist = history(run_dir)
-    assert set(hist.target) == {"ring", "sheet"}
-    for target, h in hist.groupby("target"):
-        assert (h.n_collapsed < h.n_evaluated).all(), (target, h.n_collapsed.tolist())
-        best = h.sort_values("generation").best.to_numpy(dtype=float)
-        assert np.isfinite(best).all() and best[-1] > best[0], (target, best)
 
 
 def test_make_help_lists_every_target() -> None:
@@ -186,7 +166,7 @@ def test_make_sweep_grid_ends_with_a_best_job_better_than_its_worst(tmp_path: Pa
 def test_the_smoke_preset_tunes_and_tracks(tmp_path: Path) -> None:
     run_dir = tmp_path / "smoke"
     ok(pipeline("experiment=smoke", *QUIET, f"hydra.run.dir={run_dir}"))
-    hist = history(run_dir)
+    hist = pd.read_csv(run_dir / "tune" / "ga_history.csv")
     for target, h in hist.groupby("target"):
         best = h.sort_values("generation").best.to_numpy(dtype=float)
         assert (h.n_collapsed < h.n_evaluated).all() and np.isfinite(best).all(), target

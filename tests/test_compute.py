@@ -11,6 +11,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 from hydra import compose, initialize_config_dir
+from outcomes import TINY_BOUND, assert_tracked
 
 from mcan.errors import ConfigError
 from pipeline.compute import LAUNCHERS, check_compute, check_launcher, map_tasks
@@ -76,6 +77,7 @@ def test_track_results_do_not_depend_on_the_worker_count(tmp_path: Path) -> None
     two = run(cfg_of(*TINY, "logs=light", "compute.n_jobs=2", "stages=[track,score]", f"input={tmp_path / 'one'}"),
               tmp_path / "two")
     a, b = tmp_path / "one", tmp_path / "two"
+    assert_tracked(a, TINY_BOUND)  # a real result before the two are compared
     assert (a / "metrics.csv").read_bytes() == (b / "metrics.csv").read_bytes()
     assert _estimates(a) == _estimates(b) and len(_estimates(a)) == 4  # 2 drives x 2 models
     timing = ["seconds", "cpu_s", "steps_per_s", "drive_file"]  # drive_file: relative to each run folder

@@ -155,3 +155,36 @@ def test_pipeline_refuses_a_drive_beyond_the_range_before_tracking(tmp_path: Pat
                                               r"outside the tracker's speed range \[0, 5\] m/step"):
         run(cfg, tmp_path / "run")
     assert not list((tmp_path / "run").rglob("estimates/*/*/*.parquet"))
+
+
+@pytest.mark.parametrize("kind", ["single", "multi"])
+def test_both_trackers_track_every_speed_up_to_what_the_sheet_represents(kind: str, tmp_path: Path) -> None:
+    """Up to the largest speed the largest sheet represents (its command stays below half the sheet:
+    a little under 99 m/step single-scale, 784 m/step multiscale), a straight drive ends within 1 % of
+    its length and no step decodes backwards; faster is refused by name, in the library and, past
+    the sheet's geometric limit, before the pipeline does any work."""
+    make = TrackerConfig.single_scale if kind == "single" else TrackerConfig.multiscale
+    geometric = make().representable_speed
+    assert geometric == (99.0 if kind == "single" else 784.0)
+    top = Tracker(make(max_speed=geometric))
+    limit = top.speed_limit
+    assert 0.9 * geometric < limit <= geometric
+    for vmax in (0.25 * limit, 0.5 * limit, limit):
+        tr = Tracker(make(max_speed=vmax))
+        assert tr.speed_limit == pytest.approx(vmax, rel=0.01)  # (the gain table is measured up to max_speed)
+        vmax = tr.speed_limit
+        res = tr.run(np.full(100, vmax), np.zeros(100))
+        assert np.all(np.diff(res.x) > 0), vmax  # every step decoded forwards
+        assert res.x[-1] == pytest.approx(100 * vmax, rel=0.01) and abs(res.y[-1]) < 0.01 * 100 * vmax, vmax
+    with pytest.raises(InputRangeError, match=rf"outside .*\[0, {limit:.6g}\] m/step \(the largest sheet, .* "
+                                              r"represents at most"):
+        top.run(np.full(10, limit + 0.5), np.zeros(10))
+    from pipeline.run import run
+    from test_pipeline import TINY, cfg_of
+
+    model = "singlescale" if kind == "single" else "multiscale"
+    tiny = [o for o in TINY if not o.startswith("model.trackers")]
+    with pytest.raises(ConfigError, match=rf"model\.max_speed={geometric + 1}: model\.trackers\.{kind} .* "
+                                          rf"represents at most {geometric:g} m/step"):
+        run(cfg_of(*tiny, f"model={model}", f"model.max_speed={geometric + 1}"), tmp_path / "run")
+    assert not (tmp_path / "run").exists()

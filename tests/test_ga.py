@@ -281,7 +281,7 @@ def test_a_generation_that_entirely_collapses_stops_the_run_saying_why(tmp_path:
 
 def test_what_no_gene_changes_is_built_before_the_first_generation(tmp_path: Path) -> None:
     # the ring fitness's small sheet must hold a bump: at 8 x 8 the fixed sheet covers it all
-    with pytest.raises(ConfigError, match=r"ga\.ring_sheet_size=8: the ring fitness tracker cannot be built: .*no bump"):
+    with pytest.raises(ConfigError, match=r"ga\.ring_sheet_size=8: the ring fitness tracker cannot be built: .*bump"):
         check_ga(tiny(ring_sheet_size=8))
     # tuning only the sheets keeps the base ring, which must follow model.max_turn
     slow_ring = tiny(target="sheet")

@@ -19,6 +19,7 @@ import pandas as pd
 import pytest
 import yaml
 from hydra import compose, initialize_config_dir
+from outcomes import assert_the_ga_did_its_job
 
 from mcan.errors import ConfigError
 from pipeline.run import CONF_DIR, run
@@ -214,6 +215,7 @@ def test_an_interrupted_tune_resumes_to_the_same_result(tmp_path: Path) -> None:
     whole = tmp_path / "whole"
     out = pipeline(*tune, f"hydra.run.dir={whole}")
     assert out.returncode == 0, out.stderr[-3000:]
+    assert_the_ga_did_its_job(whole)  # a real result before the resumed one is compared with it
 
     cut = tmp_path / "cut"
     proc = subprocess.Popen([*PIPELINE, *tune, f"hydra.run.dir={cut}"], cwd=ROOT, stdout=subprocess.PIPE,
@@ -238,6 +240,7 @@ def test_an_interrupted_tune_resumes_to_the_same_result(tmp_path: Path) -> None:
         text = (run_dir / "tune" / "tuned_network.yaml").read_text()
         return [line for line in text.splitlines() if not line.startswith("#")]
 
+    assert_the_ga_did_its_job(cut)
     assert params(cut) == params(whole)
     bad = pipeline(f"resume={tmp_path / 'nowhere'}")
     assert bad.returncode == 2 and "not a run folder" in bad.stderr
