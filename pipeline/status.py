@@ -8,10 +8,12 @@ time, so the file is always whole::
      "started": "2026-12-13T18:53:21.123+00:00", "ended": ..., "duration_s": ...,
      "command": "python -m pipeline seed=1", "overrides": ["seed=1"], "cwd": ..., "run_dir": ...,
      "git": {"commit": "...", "dirty": false}, "versions": {...}, "pid": ..., "host": ...,
+     "pid_started": <the process's start time, s since the epoch>,
      "attempts": [...earlier attempts of a resumed run...]}
 
 A folder whose ``status.json`` still says ``running`` after its process is gone was killed
-(``kill -9``, power loss): the pid and host say which process it was.
+(``kill -9``, power loss): the pid and host say which process it was, and
+:func:`process_alive` tells whether it still runs (on this host).
 """
 
 from __future__ import annotations
@@ -27,10 +29,12 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import psutil
+
 from pipeline.files import write_text_atomic
 from pipeline.provenance import git_info, package_versions
 
-__all__ = ["STATUS", "RunRecord", "command_line", "read_status"]
+__all__ = ["STATUS", "RunRecord", "command_line", "process_alive", "read_status"]
 
 STATUS = "status.json"
 
@@ -57,6 +61,22 @@ def read_status(run_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
+def process_alive(record: dict[str, Any]) -> bool | None:
+    """Whether the process a status record names still runs: ``None`` when it ran on another host.
+
+    The pid and its start time must both match, so a pid the system gave to a later process does
+    not count.
+    """
+    if record.get("host") != socket.gethostname():
+        return None
+    try:
+        proc = psutil.Process(int(record["pid"]))
+    except (psutil.NoSuchProcess, KeyError, TypeError, ValueError):
+        return False
+    started = record.get("pid_started")
+    return started is None or abs(proc.create_time() - float(started)) < 1e-3
+
+
 class RunRecord:
     """The status record of one run folder (see the module docstring)."""
 
@@ -79,7 +99,8 @@ class RunRecord:
             "status": "running", "error": None, "started": _now(), "ended": None, "duration_s": None,
             "command": command_line(), "overrides": list(overrides), "cwd": str(Path.cwd()),
             "run_dir": str(run_dir.resolve()), "git": git_info(), "versions": package_versions(),
-            "pid": os.getpid(), "host": socket.gethostname(), **(extra or {}),
+            "pid": os.getpid(), "host": socket.gethostname(), "pid_started": psutil.Process().create_time(),
+            **(extra or {}),
         }
         if attempts:
             data["attempts"] = attempts

@@ -6,6 +6,7 @@ import itertools
 import json
 import math
 import re
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ from mcan.ga import (
     GASettings,
     GAState,
     GeneSpec,
+    genes_from_dicts,
     init_population,
     mutate,
     next_generation,
@@ -300,3 +302,21 @@ def test_bad_target_is_an_error(tmp_path) -> None:  # type: ignore[no-untyped-de
     with pytest.raises(ConfigError, match=r"ga\.target='wings'"):
         run_tune(tiny(target="wings"), tmp_path)
     assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_the_wide_preset_holds_the_shipped_set_and_the_paper_preset_keeps_the_papers_ranges() -> None:
+    from hydra import compose, initialize_config_dir
+
+    from pipeline.run import CONF_DIR
+    from pipeline.schema import register, to_object
+
+    register()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        wide, paper = (to_object(compose(config_name="config", overrides=[f"ga={g}"])).ga for g in ("wide", "paper"))
+    for net, shipped in zip(("sheet", "ring"), SHIPPED, strict=True):
+        genes = genes_from_dicts([asdict(g) for g in getattr(wide, f"{net}_genes")])
+        assert {g.name for g in genes} == {g.name for g in PAPER_GENES}
+        for g in genes:
+            assert g.contains(getattr(shipped, g.name)), (net, g, getattr(shipped, g.name))
+        assert genes_from_dicts([asdict(g) for g in getattr(paper, f"{net}_genes")]) == PAPER_GENES
+    assert wide.population == paper.population == 24 and wide.generations == paper.generations == 20

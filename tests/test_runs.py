@@ -244,3 +244,31 @@ def test_an_interrupted_tune_resumes_to_the_same_result(tmp_path: Path) -> None:
     assert params(cut) == params(whole)
     bad = pipeline(f"resume={tmp_path / 'nowhere'}")
     assert bad.returncode == 2 and "not a run folder" in bad.stderr
+
+
+def test_resume_refuses_a_run_that_is_running_or_finished(tmp_path: Path) -> None:
+    import psutil
+
+    done = tmp_path / "done"
+    out = pipeline(*TINY, "stages=[generate]", f"hydra.run.dir={done}")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert status_of(done)["status"] == "ok"
+    again = pipeline(f"resume={done}")
+    assert again.returncode == 2 and f"resume={done}: that run finished ok" in again.stderr, again.stderr
+    record = status_of(done)
+    # a live process on this host (this test's own) still running it: two writers are refused
+    live = {**record, "status": "running", "pid": os.getpid(), "pid_started": psutil.Process().create_time()}
+    (done / "status.json").write_text(json.dumps(live))
+    busy = pipeline(f"resume={done}")
+    assert busy.returncode == 2 and f"that run is still running (pid {os.getpid()} on" in busy.stderr, busy.stderr
+    assert len(busy.stderr.strip().splitlines()) == 1 and "Traceback" not in busy.stderr
+    elsewhere = {**live, "host": "another-host"}
+    (done / "status.json").write_text(json.dumps(elsewhere))
+    far = pipeline(f"resume={done}")
+    assert far.returncode == 2 and "running on host another-host" in far.stderr, far.stderr
+    # a record whose process is gone (killed) resumes
+    (done / "status.json").write_text(json.dumps({**live, "pid_started": 1.0}))
+    ok = pipeline(f"resume={done}")
+    assert ok.returncode == 0, ok.stderr[-3000:]
+    st = status_of(done)
+    assert st["status"] == "ok" and st["attempts"][-1]["status"] == "running"
