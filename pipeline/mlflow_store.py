@@ -467,7 +467,7 @@ class Tracker:
         return self._run_id
 
     def finish(self, status: str, error: BaseException | None = None,
-               results: dict[str, Any] | None = None) -> str | None:
+               results: dict[str, Any] | None = None, *, quiet: bool = False) -> str | None:
         """Close the run: ``status`` is ok, failed or interrupted (FINISHED, FAILED, KILLED in MLflow).
 
         ``results`` (what :func:`pipeline.run.run` returned) gives the objective; the metrics and
@@ -475,7 +475,8 @@ class Tracker:
         when the run has a status record. Waits up to ``tracking.wait_s`` for the record to be
         complete, then leaves the helper to complete it in the background (a loaded machine);
         returns the MLflow run id, or None when the run could not be recorded (with a warning).
-        Only the first call does anything.
+        With ``quiet`` (a failed run, whose error lines end the terminal output) the outcome is
+        written to the run's log file only. Only the first call does anything.
         """
         proc = self._proc
         if proc is None or proc.stdin is None:
@@ -503,16 +504,26 @@ class Tracker:
             rec = _read_json(self._folder / RECORD)
             _write_json(self._folder / RECORD, {**(rec if isinstance(rec, dict) else {}),
                                                 "start_s": round(self.start_s, 3), "wait_s": round(wait, 3)})
+        say = _file_only if quiet else log.log
         if done:
-            log.info("tracking: MLflow run %s (%s) in %s", self._run_id, MLFLOW_STATUS.get(status, "KILLED"), self._uri)
+            say(logging.INFO, "tracking: MLflow run %s (%s) in %s", self._run_id, MLFLOW_STATUS.get(status, "KILLED"),
+                self._uri)
             return self._run_id
         if self._error is not None or self._eof:
             why = self._error or "the recording process ended before the record was complete"
-            log.warning("tracking: the run was not recorded in %s: %s (details: %s)", self._uri, why, details)
+            say(logging.WARNING, "tracking: the run was not recorded in %s: %s (details: %s)", self._uri, why, details)
             return None
-        log.info("tracking: MLflow run %s (%s) in %s, completed in the background (after %.1f s; details: %s)",
-                 self._run_id or "(being opened)", MLFLOW_STATUS.get(status, "KILLED"), self._uri, wait, details)
+        say(logging.INFO, "tracking: MLflow run %s (%s) in %s, completed in the background (after %.1f s; details: %s)",
+            self._run_id or "(being opened)", MLFLOW_STATUS.get(status, "KILLED"), self._uri, wait, details)
         return self._run_id
+
+
+def _file_only(level: int, msg: str, *args: Any) -> None:
+    """Log to the run's log file (the root logger's file handlers) and not to the console."""
+    record = log.makeRecord(log.name, level, __file__, 0, msg, args, None)
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.FileHandler):
+            handler.handle(record)
 
 
 def _release(proc: subprocess.Popen[bytes]) -> None:

@@ -15,6 +15,7 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -133,19 +134,23 @@ def _log_to_file(line: str, exc: BaseException | None = None) -> None:
             handler.handle(record)
 
 
-def _failed(exc: BaseException, record: RunRecord, multirun: bool) -> None:
+def _failed(exc: BaseException, record: RunRecord, multirun: bool, close: Callable[[], object]) -> None:
     """Put a failure on record, then report it: plain lines for user errors, a traceback otherwise.
 
+    ``close`` completes the run's other records (MLflow) once ``status.json`` holds the outcome,
+    before the error line, so that the error line is the last of ``run.log`` and of the terminal.
     In a multirun the job returns ``None`` and the sweep goes on (the summary reads the job's
     record; Optuna marks a trial whose value is not a number as failed), except on an
     interrupt, which stops the sweep.
     """
     if isinstance(exc, KeyboardInterrupt):
         record.finish("interrupted", exc if str(exc) else Interrupted("interrupted by the user (Ctrl-C)"))
+        close()
         _log_to_file(record.error_line)
         print(f"{record.error_line}\nrun folder: {record.run_dir}", file=sys.stderr)
         raise SystemExit(143 if isinstance(exc, Terminated) else 130) from None
     record.finish("failed", exc)
+    close()
     user_error = isinstance(exc, USER_ERRORS)
     _log_to_file(record.error_line, None if user_error else exc)
     if user_error and not os.environ.get("HYDRA_FULL_ERROR"):
@@ -181,10 +186,10 @@ def main(cfg: DictConfig) -> float | None:
     except BaseException as exc:  # every outcome goes on record; _failed re-raises or returns None
         if isinstance(exc, SystemExit | GeneratorExit):
             raise
-        try:
-            _failed(exc, record, multirun)
-        finally:
-            tracking.finish(record.data["status"], exc)
+        def close(error: BaseException = exc) -> object:  # once status.json holds the outcome
+            return tracking.finish(record.data["status"], error, quiet=True)
+
+        _failed(exc, record, multirun, close)
         return None
     objective = float(res["objective"])
     record.finish("ok", objective=objective if math.isfinite(objective) else None,

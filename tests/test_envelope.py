@@ -179,8 +179,9 @@ def test_both_trackers_track_every_speed_up_to_what_the_sheet_represents(kind: s
     with pytest.raises(InputRangeError, match=rf"outside .*\[0, {limit:.6g}\] m/step \(the largest sheet, .* "
                                               r"represents at most"):
         top.run(np.full(10, limit + 0.5), np.zeros(10))
-    from pipeline.run import run
     from test_pipeline import TINY, cfg_of
+
+    from pipeline.run import run
 
     model = "singlescale" if kind == "single" else "multiscale"
     tiny = [o for o in TINY if not o.startswith("model.trackers")]

@@ -94,6 +94,15 @@ def test_a_user_error_is_two_plain_lines_exit_2_and_on_record(tmp_path: Path) ->
     assert (run_dir / "run.log").read_text().strip().splitlines()[-1].endswith(
         f"failed: ConfigError: {st['error']['message']}")
     assert not (run_dir / "data").exists()
+    # with MLflow tracking on, its record is completed first: the error lines end the terminal and run.log
+    tracked = tmp_path / "tracked"
+    out = pipeline(*[o for o in TINY if o != "tracking=off"], f"tracking.uri=sqlite:///{tmp_path / 'mlflow.db'}",
+                   "network.sheet.gamma=-1", f"hydra.run.dir={tracked}")
+    assert out.returncode == 2 and "tracking:" not in out.stdout + out.stderr, (out.stdout, out.stderr)
+    assert len(out.stderr.strip().splitlines()) == 2
+    log_lines = (tracked / "run.log").read_text().strip().splitlines()
+    assert log_lines[-1].endswith("failed: ConfigError: " + status_of(tracked)["error"]["message"])
+    assert any("tracking: MLflow run" in ln for ln in log_lines[:-1])
     # Hydra's own config errors (a typo in a key) are user errors too: exit 2, no traceback
     typo = pipeline("network.sheet.gama=1", f"hydra.run.dir={tmp_path / 'typo'}")
     assert typo.returncode == 2 and "Traceback" not in typo.stderr
