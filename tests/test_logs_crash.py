@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -12,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import psutil
 import pytest
 from test_logs_mcap import read_mcap, steps_of
 
@@ -108,10 +110,30 @@ def test_kill_9_then_repair(tmp_path: Path, delay: float) -> None:
         proc.communicate(timeout=60)
     assert proc.returncode == -signal.SIGKILL
     assert _verify(out / "run.rrd", tmp_path).returncode != 0  # no footer yet
-    rep = subprocess.run([sys.executable, "-m", "pipeline.logs", "repair", str(tmp_path / "run")], cwd=ROOT,
+    # the run's record, and files a worker killed before its first record left behind
+    run_dir = tmp_path / "run"
+    dead = {"status": "running", "pid": proc.pid, "host": os.uname().nodename, "pid_started": 1.0}
+    (run_dir / "status.json").write_text(json.dumps(dead))
+    (run_dir / "logs" / "multi" / "empty_0").mkdir()
+    (run_dir / "logs" / "multi" / "empty_0" / "run.mcap").write_bytes(b"")
+    (run_dir / "logs" / "multi" / "empty_0" / "run.rrd").write_bytes(b"")
+    (run_dir / "logs" / "multi" / "garbage_0").mkdir()
+    (run_dir / "logs" / "multi" / "garbage_0" / "run.mcap").write_bytes(b"not an mcap file at all")
+    live = {**dead, "pid": os.getpid(), "pid_started": psutil.Process().create_time()}
+    (run_dir / "status.json").write_text(json.dumps(live))
+    busy = subprocess.run([sys.executable, "-m", "pipeline.logs", "repair", str(run_dir)], cwd=ROOT,
+                          capture_output=True, text=True, env=_env(tmp_path), check=False)
+    assert busy.returncode == 2 and "its run runs (pid" in busy.stderr, busy.stderr  # a live run is left alone
+    assert _verify(out / "run.rrd", tmp_path).returncode != 0
+    (run_dir / "status.json").write_text(json.dumps(dead))
+    rep = subprocess.run([sys.executable, "-m", "pipeline.logs", "repair", str(run_dir)], cwd=ROOT,
                          capture_output=True, text=True, env=_env(tmp_path), check=False)
     assert rep.returncode == 0, rep.stderr
-    assert rep.stdout.count("repaired") == 2, rep.stdout
+    actions = [ln.split()[0] for ln in rep.stdout.splitlines()]
+    assert actions.count("repaired") == 2 and actions.count("empty") == 3 and actions[-1] == "killed", rep.stdout
+    assert sorted(p.name for p in run_dir.rglob("*.empty")) == ["run.mcap.empty", "run.mcap.empty", "run.rrd.empty"]
+    status = json.loads((run_dir / "status.json").read_text())
+    assert status["status"] == "killed" and status["repaired"] and status["error"]["type"] == "Killed"
 
     counts, msgs, meta, summary = read_mcap(out / "run.mcap")  # make_reader with a summary
     assert {t: len(m) for t, m in msgs.items()} == counts
@@ -130,7 +152,8 @@ def test_kill_9_then_repair(tmp_path: Path, delay: float) -> None:
 
     again = subprocess.run([sys.executable, "-m", "pipeline.logs", "repair", str(tmp_path / "run")], cwd=ROOT,
                            capture_output=True, text=True, env=_env(tmp_path), check=False)
-    assert again.returncode == 0 and again.stdout.count("complete") == 2, again.stdout
+    assert again.returncode == 0 and [ln.split()[0] for ln in again.stdout.splitlines()] == ["complete"] * 2, \
+        again.stdout
 
 
 def test_sigterm_finishes_the_files(tmp_path: Path) -> None:

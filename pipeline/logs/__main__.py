@@ -2,8 +2,10 @@
 
 Every ``.mcap`` and ``.rrd`` under the folder is checked; a file that a killed run left
 without its summary/footer is rewritten with every record it holds and marked ``cut short``
-(see :mod:`pipeline.logs.repair`). Exit code 0 when every file is readable afterwards, 2 with
-a one-line reason otherwise.
+(see :mod:`pipeline.logs.repair`); a file with nothing to keep is renamed ``<name>.empty`` and
+the others are still repaired; a ``status.json`` left ``running`` by a process that is gone
+becomes ``killed``. Exit code 0 when every file is readable afterwards, 2 with a one-line
+reason otherwise (a run whose process still runs is left alone).
 """
 
 from __future__ import annotations

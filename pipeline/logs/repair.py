@@ -10,18 +10,25 @@ so the repair re-reads them and writes a complete file in place:
 * ``.rrd`` - the recording is merged (``rerun rrd merge``) with a small recording of the same
   id that sets ``/run`` to ``cut short`` and logs the cut in ``/events``.
 
-Files that are already complete are left alone.
+Files that are already complete are left alone. A file with nothing to keep (0 bytes, or no
+MCAP header: the process was killed before its first record) is reported and renamed to
+``<name>.empty``, so readers of the folder do not stop at it; every other file is still
+repaired. A run folder whose ``status.json`` still says ``running`` while its process is gone
+is taken to ``killed`` (with the time of the repair); the files of a run whose process still
+runs are not touched.
 """
 
 from __future__ import annotations
 
 import io
+import json
 import shutil
 import subprocess
 import sys
 import tempfile
 import warnings
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 
 from mcap.exceptions import McapError
@@ -31,6 +38,8 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from pipeline.common import StageError
+from pipeline.files import write_text_atomic
+from pipeline.status import STATUS, process_alive, read_status
 
 __all__ = ["Repaired", "mcap_complete", "repair_mcap", "repair_rrd", "repair_run", "rerun_cli", "rrd_complete"]
 
@@ -39,7 +48,8 @@ CUT_SHORT = "cut short"
 
 @dataclass(frozen=True)
 class Repaired:
-    """What :func:`repair_run` did to one file (``action``: ``complete`` or ``repaired``)."""
+    """What :func:`repair_run` did to one file (``action``: ``complete``, ``repaired``, ``empty`` or,
+    for a ``status.json``, ``killed``)."""
 
     path: Path
     action: str
@@ -106,7 +116,7 @@ def repair_mcap(path: Path) -> Repaired:
         return Repaired(path, "complete", None, "has its summary")
     records, compression, lost = _records(path)
     if not records or not isinstance(records[0], Header):
-        raise StageError(f"logs repair: {path} is not an MCAP file (no MCAP header)")
+        return _set_aside(path, "no MCAP header" if path.stat().st_size else "0 bytes")
     schemas = {r.id: r for r in records if isinstance(r, Schema)}
     channels = {r.id: r for r in records if isinstance(r, Channel)}
     msgs = [r for r in records if isinstance(r, Message) and r.channel_id in channels]
@@ -159,7 +169,7 @@ def _rrd_contents(path: Path) -> tuple[str, str, int | None, str]:
         reader = RrdReader(str(path))
         entries = reader.recordings()
         if not entries:
-            raise StageError(f"logs repair: {path} holds no recording")
+            raise RuntimeError(f"{path} holds no recording")
         entry = entries[0]
         last: int | None = None
         text = ""
@@ -182,7 +192,10 @@ def repair_rrd(path: Path) -> Repaired:
         return Repaired(path, "complete", None, "passes rerun rrd verify")
     import rerun as rr
 
-    app, rec_id, last, text = _rrd_contents(path)
+    try:
+        app, rec_id, last, text = _rrd_contents(path)
+    except RuntimeError as exc:  # rerun's reader: "file too small to be an RRD", a bad first frame
+        return _set_aside(path, f"no recording can be read ({exc})")
     step = last or 0
     with tempfile.TemporaryDirectory(dir=path.parent) as tmp_dir:
         status = Path(tmp_dir) / "status.rrd"
@@ -207,13 +220,47 @@ def repair_rrd(path: Path) -> Repaired:
     return Repaired(path, "repaired", last, f"merged with a '{CUT_SHORT}' status, recording {rec_id}")
 
 
+def _set_aside(path: Path, why: str) -> Repaired:
+    """Rename a log file with nothing to keep to ``<name>.empty``."""
+    empty = path.with_name(path.name + ".empty")
+    path.replace(empty)
+    return Repaired(empty, "empty", None, f"{why}: nothing to keep, renamed from {path.name}")
+
+
+def _close_status(folder: Path) -> Repaired | None:
+    """Take a ``running`` status whose process is gone to ``killed``; refuse a run that still runs."""
+    status = read_status(folder)
+    if status is None or status.get("status") != "running":
+        return None
+    alive = process_alive(status)
+    if alive or alive is None:
+        where = "runs" if alive else f"may still run on host {status.get('host')}"
+        raise StageError(f"logs repair: {folder}: its run {where} (pid {status.get('pid')}); repair the files "
+                         "once it has ended")
+    when = datetime.now(UTC).isoformat(timespec="milliseconds")
+    status.update(status="killed", repaired=when, error=status.get("error") or {
+        "type": "Killed", "message": "the process ended without finishing its record (kill -9, power loss); "
+                                     f"logs repaired at {when}"})
+    write_text_atomic(folder / STATUS, json.dumps(status, indent=2, default=str) + "\n")
+    return Repaired(folder / STATUS, "killed", None, f"status running -> killed (pid {status.get('pid')} is gone)")
+
+
 def repair_run(folder: Path) -> list[Repaired]:
-    """Repair every ``.mcap`` and ``.rrd`` under ``folder``."""
+    """Repair every ``.mcap`` and ``.rrd`` under ``folder`` and close the status of a killed run in it."""
     if not folder.is_dir():
         raise StageError(f"logs repair: {folder} is not a folder")
+    runs = sorted({p.parent for p in folder.rglob(STATUS)})
+    for run in runs:  # refuse before touching a file of a run that still runs
+        status = read_status(run)
+        if status is not None and status.get("status") == "running" and process_alive(status) is not False:
+            _close_status(run)
     done: list[Repaired] = []
     for path in sorted(folder.rglob("*.mcap")):
-        done.append(repair_mcap(path))
+        done.append(repair_mcap(path) if path.stat().st_size else _set_aside(path, "0 bytes"))
     for path in sorted(folder.rglob("*.rrd")):
-        done.append(repair_rrd(path))
+        done.append(repair_rrd(path) if path.stat().st_size else _set_aside(path, "0 bytes"))
+    for run in runs:
+        closed = _close_status(run)
+        if closed is not None:
+            done.append(closed)
     return done
