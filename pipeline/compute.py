@@ -27,6 +27,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -145,8 +146,32 @@ def map_tasks(
     return _map_local(n, fn, context, tasks, order, done)
 
 
-def _indexed(fn: Callable[[C, T], R], context: C, i: int, task: T) -> tuple[int, R]:
+def _indexed(fn: Callable[[C, T], R], context: C, i: int, task: T, parent: int | None = None) -> tuple[int, R]:
+    if parent is not None:
+        _watch_parent(parent)
     return i, fn(context, task)
+
+
+_WATCHED: list[int] = []  # the parent this worker process watches (set once per worker)
+
+
+def _watch_parent(parent: int) -> None:
+    """In a worker process: end it as soon as the process that handed out its tasks is gone.
+
+    A worker whose parent was killed (``kill -9``) would otherwise run its task to the end and
+    keep writing; a daemon thread checks twice a second whether the worker was re-parented.
+    The files it was writing are left as they are, for ``python -m pipeline.logs repair``.
+    """
+    if _WATCHED or os.getpid() == parent:
+        return
+    _WATCHED.append(parent)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)  # no clean-up: the parent that would use its results is gone
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def _map_local(n: int, fn: Callable[[C, T], R], context: C, tasks: list[T], order: list[int],
@@ -155,7 +180,8 @@ def _map_local(n: int, fn: Callable[[C, T], R], context: C, tasks: list[T], orde
 
     results: dict[int, R] = {}
     par = Parallel(n_jobs=n, backend="loky", return_as="generator_unordered", batch_size=1)
-    gen: Iterator[tuple[int, R]] = par(delayed(_indexed)(fn, context, i, tasks[i]) for i in order)
+    me = os.getpid()
+    gen: Iterator[tuple[int, R]] = par(delayed(_indexed)(fn, context, i, tasks[i], me) for i in order)
     for i, r in gen:
         results[i] = r
         done()

@@ -113,3 +113,35 @@ def test_an_unreachable_ray_address_is_named_at_once(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=rf"compute\.address='127\.0\.0\.1:{port}': nothing answers there"):
         map_tasks(cfg.compute, _slow_square, 0.0, [1])
     assert time.perf_counter() - t < 30
+
+
+def test_kill_9_of_the_main_process_ends_its_workers(tmp_path: Path) -> None:
+    """The worker processes of ``compute=local`` end within seconds of their parent's kill -9."""
+    import signal
+    import subprocess
+    import sys
+
+    import psutil
+
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline", "compute.n_jobs=2", "data.n_drives=2",
+                             "data.length_km=20", "logs=light", "tracking=off", "progress=false",
+                             "report.figures=false", f"hydra.run.dir={run_dir}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 240
+        workers: list[psutil.Process] = []
+        while time.monotonic() < deadline and proc.poll() is None and len(workers) < 2:
+            workers = [c for c in psutil.Process(proc.pid).children(recursive=True)
+                       if "loky" in " ".join(c.cmdline()) and "resource_tracker" not in " ".join(c.cmdline())]
+            time.sleep(0.2)
+        assert len(workers) >= 2 and proc.poll() is None, "the track stage's workers did not start"
+        while time.monotonic() < deadline and not list((run_dir / "estimates").rglob("*.parquet")):
+            time.sleep(0.2)  # workers are tracking (the first drive of one model is done)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        gone, alive = psutil.wait_procs(workers, timeout=10)
+        assert not alive, f"workers still running 10 s after their parent's kill -9: {[p.pid for p in alive]}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
