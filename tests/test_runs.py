@@ -281,3 +281,15 @@ def test_resume_refuses_a_run_that_is_running_or_finished(tmp_path: Path) -> Non
     assert ok.returncode == 0, ok.stderr[-3000:]
     st = status_of(done)
     assert st["status"] == "ok" and st["attempts"][-1]["status"] == "running"
+
+
+def test_a_binary_file_as_kitti_poses_is_one_line_naming_the_file(tmp_path: Path) -> None:
+    root = tmp_path / "kitti"
+    (root / "poses").mkdir(parents=True)
+    (root / "poses" / "00.txt").write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\xff\xfe" * 10)
+    out = pipeline(*TINY, "data=kitti", f"data.kitti_root={root}", "data.kitti_sequences=[0]",
+                   f"hydra.run.dir={tmp_path / 'run'}")
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-3000:]
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 2 and str(root / "poses" / "00.txt") in lines[0] and "not a text file" in lines[0], lines
+    assert status_of(tmp_path / "run")["status"] == "failed"

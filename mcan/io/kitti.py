@@ -47,23 +47,29 @@ def read_kitti_poses(path: str | os.PathLike[str]) -> NDArray[np.float64]:
     path = Path(path)
     if not path.is_file():
         raise DataFormatError(f"KITTI pose file {path} does not exist")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise DataFormatError(f"{path}: not a text file of poses (byte {exc.start} is not UTF-8 text); "
+                              "a KITTI pose file holds 12 numbers per line") from exc
+    except OSError as exc:
+        raise DataFormatError(f"KITTI pose file {path} cannot be read ({exc.strerror})") from exc
     rows: list[list[float]] = []
-    with path.open() as fh:
-        for lineno, line in enumerate(fh, start=1):
-            parts = line.split()
-            if not parts:
-                continue
-            if len(parts) != 12:
-                raise DataFormatError(
-                    f"{path}, line {lineno}: expected 12 numbers (a row-major 3x4 [R|t]), found {len(parts)}"
-                )
-            try:
-                vals = [float(p) for p in parts]
-            except ValueError as exc:
-                raise DataFormatError(f"{path}, line {lineno}: not a number ({exc})") from exc
-            if not np.all(np.isfinite(vals)):
-                raise DataFormatError(f"{path}, line {lineno}: contains NaN or infinite values")
-            rows.append(vals)
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != 12:
+            raise DataFormatError(
+                f"{path}, line {lineno}: expected 12 numbers (a row-major 3x4 [R|t]), found {len(parts)}"
+            )
+        try:
+            vals = [float(p) for p in parts]
+        except ValueError as exc:
+            raise DataFormatError(f"{path}, line {lineno}: not a number ({exc})") from exc
+        if not np.all(np.isfinite(vals)):
+            raise DataFormatError(f"{path}, line {lineno}: contains NaN or infinite values")
+        rows.append(vals)
     if len(rows) < 2:
         raise DataFormatError(f"{path}: needs at least 2 poses to define a drive, found {len(rows)}")
     return np.asarray(rows, dtype=np.float64).reshape(-1, 3, 4)
