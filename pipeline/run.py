@@ -36,6 +36,7 @@ from pipeline.common import (
     write_text_atomic,
 )
 from pipeline.compute import check_launcher
+from pipeline.overrides import check_overrides
 from pipeline.resume import resume_args
 from pipeline.schema import Config, register, to_object
 from pipeline.status import RunRecord
@@ -215,6 +216,7 @@ def cli(argv: list[str] | None = None) -> None:
     try:
         args = resume_args(args)
         check_launcher(args)
+        check_overrides(args, config_dir=CONF_DIR)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -293,3 +293,21 @@ def test_a_binary_file_as_kitti_poses_is_one_line_naming_the_file(tmp_path: Path
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 2 and str(root / "poses" / "00.txt") in lines[0] and "not a text file" in lines[0], lines
     assert status_of(tmp_path / "run")["status"] == "failed"
+
+
+@pytest.mark.parametrize(("args", "line"), [
+    (["+netwrk.sheet.gamma=1"], "error: +netwrk.sheet.gamma=1: no such key netwrk; did you mean network?"),
+    (["network.sheet.gama=1"], "error: network.sheet.gama=1: no such key; did you mean network.sheet.gamma?"),
+    (["model.trackers.multi.sise=3"], "error: model.trackers.multi.sise=3: no such key; did you mean "
+                                      "model.trackers.multi.size?"),
+    (["--multirun", "network.sheet.gama=1,2"], "error: network.sheet.gama=1,2: no such key; did you mean "
+                                               "network.sheet.gamma?"),
+    (["city=atlantis"], "error: city=atlantis: no such option in the 'city' group; choose from berlin, brisbane, "
+                        "helsinki, local, newyork, tokyo"),
+    (["network.sheet.gamma=abc"], "error: network.sheet.gamma=abc: Value 'abc' of type 'str' could not be "
+                                  "converted to Float"),
+])
+def test_a_bad_override_is_one_line_naming_the_nearest_valid_key(args: list[str], line: str, tmp_path: Path) -> None:
+    out = pipeline(*args, f"hydra.run.dir={tmp_path / 'r'}", f"hydra.sweep.dir={tmp_path / 's'}")
+    assert out.returncode == 2 and out.stderr.strip().splitlines() == [line], out.stderr
+    assert not (tmp_path / "r").exists() and not (tmp_path / "s").exists()  # nothing started
