@@ -53,7 +53,7 @@ screenshots: $(STAMP)  ## render a demo recording in Rerun's web viewer (headles
 	$(PY) -m pipeline.logs.screenshots --docs $(ARGS)
 
 lint: $(STAMP)  ## ruff and mypy
-	$(VENV)/bin/ruff check mcan pipeline tests bench
+	$(VENV)/bin/ruff check mcan pipeline tests bench hydra_plugins
 	$(VENV)/bin/mypy
 
 clean:  ## remove the virtual environment, caches and outputs

@@ -140,7 +140,7 @@ def test_kill_9_of_the_main_process_ends_its_workers(tmp_path: Path) -> None:
             time.sleep(0.2)  # workers are tracking (the first drive of one model is done)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
-        gone, alive = psutil.wait_procs(workers, timeout=10)
+        _, alive = psutil.wait_procs(workers, timeout=10)
         assert not alive, f"workers still running 10 s after their parent's kill -9: {[p.pid for p in alive]}"
     finally:
         if proc.poll() is None:
