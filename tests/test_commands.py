@@ -156,6 +156,7 @@ def test_a_failed_trial_carries_its_error_and_an_all_failed_sweep_says_so_in_one
     assert len(summary) == 2 and (summary.status == "failed").all()
 
 
+@pytest.mark.slow  # make test runs the grid sweep in tests/test_runs.py
 def test_make_sweep_grid_ends_with_a_best_job_better_than_its_worst(tmp_path: Path) -> None:
     ok(make("sweep-grid", "data.n_drives=1", "data.length_km=1", *QUIET, f"hydra.sweep.dir={tmp_path / 'g'}"))
     summary = pd.read_csv(tmp_path / "g" / "summary.csv")
@@ -163,6 +164,7 @@ def test_make_sweep_grid_ends_with_a_best_job_better_than_its_worst(tmp_path: Pa
     assert summary.objective.iloc[0] < summary.objective.iloc[-1]  # best first
 
 
+@pytest.mark.slow  # the tuner and tracker are covered by test_make_tune_improves_fitness_and_its_result_tracks
 def test_the_smoke_preset_tunes_and_tracks(tmp_path: Path) -> None:
     run_dir = tmp_path / "smoke"
     ok(pipeline("experiment=smoke", *QUIET, f"hydra.run.dir={run_dir}"))

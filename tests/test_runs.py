@@ -167,6 +167,7 @@ def test_a_grid_sweep_with_a_failing_job_goes_on_and_records_it(tmp_path: Path) 
     by_gamma = summary.set_index(summary["network.sheet.gamma"].astype(float))
     assert by_gamma.loc[-1.0, "status"] == "failed" and "gamma=-1.0" in by_gamma.loc[-1.0, "error"]
     assert (by_gamma.loc[[0.5, 0.75], "status"] == "ok").all()
+    assert summary.objective.iloc[0] < summary.objective.iloc[1]  # best first, and the best beats the other
     assert status_of(sweep / str(by_gamma.loc[-1.0, "job"]))["status"] == "failed"
     # every job failing is the one case that exits non-zero; the summary is still written
     allbad = pipeline("--multirun", "experiment=grid_sweep", *tiny, "network.sheet.gamma=-1,-2",
@@ -175,6 +176,7 @@ def test_a_grid_sweep_with_a_failing_job_goes_on_and_records_it(tmp_path: Path) 
     assert (pd.read_csv(tmp_path / "allbad" / "summary.csv").status == "failed").all()
 
 
+@pytest.mark.slow  # make test: tests/test_commands.py continues a study and checks what it draws
 def test_an_optuna_study_persists_and_resumes(tmp_path: Path) -> None:
     import optuna
 
