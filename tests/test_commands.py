@@ -283,3 +283,16 @@ def test_screenshots_writes_a_picture_that_is_not_blank(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_make_lint_is_clean() -> None:
     ok(make("lint", timeout=900))
+
+
+@pytest.mark.slow
+def test_make_bench_writes_every_figure_it_reports() -> None:
+    """``make bench`` (about 15 min on 2 cores) ends with ``outputs/bench/bench.json`` holding each
+    figure the README quotes, every one a finite, positive number."""
+    ok(make("bench", timeout=3600))
+    bench = json.loads((ROOT / "outputs" / "bench" / "bench.json").read_text())
+    for key in ("multiscale_steps_per_s", "singlescale_steps_per_s", "n400_over_n100", "peak_rss_mb",
+                "ga_generation_s", "ga_paper_settings_total_s", "logging_overhead_full", "logging_overhead_light",
+                "track_parallel_speedup", "ray_overhead_per_task_ms"):
+        assert isinstance(bench.get(key), int | float) and math.isfinite(bench[key]) and bench[key] > 0, key
+    assert bench["multiscale_steps_per_s"] > 1000  # the compiled tracker, not a fallback
