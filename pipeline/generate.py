@@ -128,6 +128,12 @@ def generate(cfg: Config, run_dir: Path) -> dict[str, Any]:
     write_csv_atomic(index, run_dir / INDEX)
     skipped_df = pd.DataFrame(skipped, columns=["dataset", "item", "reason"])
     write_csv_atomic(skipped_df, run_dir / "data" / "skipped.csv")
-    log.info("generate: %d drives (%s), %.1f km in all", len(index),
-             ", ".join(f"{k}: {v}" for k, v in index.groupby("dataset").size().items()), index.distance_m.sum() / 1000)
+    log.info("generate: %d drives (%s), %s in all", len(index),
+             ", ".join(f"{k}: {v}" for k, v in index.groupby("dataset").size().items()),
+             distance_text(float(index.distance_m.sum())))
     return {"drives": index, "skipped": skipped_df}
+
+
+def distance_text(metres: float) -> str:
+    """A distance for people: ``850 m`` below a kilometre, ``12.3 km`` from there."""
+    return f"{metres:.0f} m" if metres < 999.5 else f"{metres / 1000:.1f} km"

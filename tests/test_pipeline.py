@@ -223,3 +223,9 @@ def test_reproduce_beats_the_paper_on_every_row(tmp_path: Path, paper_root: Path
     assert {"Berlin", "Tokyo", "kitti"} <= set(multi.dataset)
     assert (multi.ate_per_m_mean < multi.paper_mean).all(), multi.to_string()
     assert (res["score"]["metrics"].status == "ok").all()
+
+
+def test_short_drive_totals_are_in_metres() -> None:
+    from pipeline.generate import distance_text
+
+    assert [distance_text(x) for x in (12.4, 999.4, 999.6, 12345.0)] == ["12 m", "999 m", "1.0 km", "12.3 km"]
