@@ -31,6 +31,10 @@ hydra:
     dir: ${unique_dir:outputs/sweeps/${now:%Y-%m-%d_%H-%M-%S}_${experiment_name}}
     subdir: ${hydra.job.num}
   callbacks:
+    # what is written to stderr while the config is composed is held until the run or sweep
+    # starts (a bad override then ends as one line: pipeline/overrides.py)
+    stderr:
+      _target_: pipeline.run.StderrRelease
     # every multirun is one MLflow parent run, each job a child run (tracking=off: none); listed
     # first so that it ends last (Hydra ends callbacks in reverse), after summary.csv is written
     tracking:

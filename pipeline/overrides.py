@@ -22,7 +22,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from mcan.errors import ConfigError
 
-__all__ = ["check_overrides"]
+__all__ = ["check_overrides", "nearest_key"]
 
 #: Flags after which Hydra does something else than a run (help, printing the config, ...).
 _HYDRA_INFO = ("-h", "--help", "--hydra-help", "-c", "--cfg", "-i", "--info", "--shell-completion", "-sc")
@@ -40,7 +40,7 @@ def _first_value(parser: OverridesParser, text: str) -> str:
     return f"{override.get_key_element()}={first}"
 
 
-def _nearest(key: str, schema: Any) -> str:
+def nearest_key(key: str, schema: Any) -> str:
     """``; did you mean <key>?`` for the valid key closest to a misspelled dotted ``key`` (or nothing)."""
     parts = key.lstrip("+~").split(".")
     node = schema
@@ -94,7 +94,7 @@ def _plain(exc: BaseException, texts: Sequence[str], overrides: Sequence[str], c
         msg = str(cause).splitlines()[0]
         if key and ("not in" in msg or "not found" in msg):
             culprit = _which(overrides, key)
-            hint = _nearest(key, _keys_without(config_dir, overrides, culprit))
+            hint = nearest_key(key, _keys_without(config_dir, overrides, culprit))
             return f"{_which(texts, key)}: no such key{f' {key}' if key != culprit.split('=')[0] else ''}{hint}"
         return f"{_which(texts, key) if key else 'override'}: {msg}"
     return str(exc).splitlines()[0]

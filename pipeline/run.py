@@ -9,18 +9,21 @@ sweepers.
 
 from __future__ import annotations
 
+import io
 import logging
 import math
 import os
+import shutil
 import signal
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
@@ -174,6 +177,7 @@ def main(cfg: DictConfig) -> float | None:
     ``run.log``. In a multirun a failed job returns ``None`` so that the sweep goes on.
     """
     _STATE["task_started"] = True
+    release_stderr()
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
     multirun = hc.mode == RunMode.MULTIRUN
@@ -216,29 +220,88 @@ def cli(argv: list[str] | None = None) -> None:
     try:
         args = resume_args(args)
         check_launcher(args)
-        check_overrides(args, config_dir=CONF_DIR)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
     sys.argv = [sys.argv[0], *args]
     multirun = any(a in ("-m", "--multirun") for a in args)
     signal.signal(signal.SIGTERM, _on_sigterm)
+    _hold_stderr()
     try:
         main()
     except KeyboardInterrupt as exc:  # outside a task: while composing, or a sweep stopped
         code = 143 if isinstance(exc, Terminated) else 130
+        release_stderr()
         print("interrupted", file=sys.stderr)
         if multirun:
             _sweep_exit(SystemExit(code))
         raise SystemExit(code) from None
     except SystemExit as exc:
+        if exc.code == 1 and not _STATE["task_started"]:
+            _config_error(args)  # Hydra reported a config error before any task ran
+        release_stderr()
         if multirun:
             _sweep_exit(exc)
-        if exc.code == 1 and not _STATE["task_started"]:
-            raise SystemExit(2) from None  # Hydra reported a config error before any task ran
         raise
+    finally:
+        release_stderr()
     if multirun:
         _sweep_exit(None)
+
+
+_HELD: list[tuple[io.StringIO, TextIO]] = []  # what Hydra writes to stderr before the run starts
+
+
+def _hold_stderr() -> None:
+    """Hold what is written to stderr until the run or sweep starts (:func:`release_stderr`).
+
+    Hydra reports a bad override with several lines of its own; held, they are replaced by the
+    one line of :func:`_config_error`. Anything else written meanwhile is passed on at the start.
+    """
+    _HELD.append((io.StringIO(), sys.stderr))
+    sys.stderr = _HELD[-1][0]
+
+
+def release_stderr(*, drop: bool = False) -> str:
+    """Give stderr back and pass on what was held (``drop``: return it instead)."""
+    if not _HELD:
+        return ""
+    held, real = _HELD.pop()
+    sys.stderr = real
+    text = held.getvalue()
+    if not drop and text:
+        real.write(text)
+        real.flush()
+    return text
+
+
+class StderrRelease(Callback):
+    """Hydra callback: stderr is given back once the configuration is composed, when the run or the
+    first job in this process starts (a job composes its own configuration first). A sweep whose
+    jobs run in worker processes gives it back when the sweep ends."""
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        release_stderr()
+
+    def on_job_start(self, config: DictConfig, **kwargs: Any) -> None:
+        release_stderr()
+
+
+def _config_error(args: list[str]) -> None:
+    """Exit 2 with one line for a configuration Hydra could not compose (its own report if none is found)."""
+    from pipeline.schema import CLAIMED
+
+    hydra_said = release_stderr(drop=True)
+    for folder in map(Path, CLAIMED):  # a sweep folder claimed for jobs that never started: nothing to keep
+        if folder.is_dir() and {p.name for p in folder.iterdir()} <= {"multirun.yaml"}:
+            shutil.rmtree(folder)
+    try:
+        check_overrides(args, config_dir=CONF_DIR)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    sys.stderr.write(hydra_said)
+    raise SystemExit(2) from None
 
 
 def _sweep_exit(exc: SystemExit | None) -> None:

@@ -15,7 +15,7 @@ from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf, open_dict
-from omegaconf.errors import MissingMandatoryValue
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError, MissingMandatoryValue
 
 from mcan.errors import ConfigError
 from mcan.ga import PAPER_GENES, GASettings
@@ -363,7 +363,13 @@ def to_object(cfg: DictConfig) -> Config:
         raise ConfigError(f"config value {exc.full_key} is required but not set (pass {exc.full_key}=...)") from exc
     assert isinstance(plain, dict)
     plain.pop("hydra", None)
-    merged = OmegaConf.merge(OmegaConf.structured(Config), plain)
+    schema = OmegaConf.structured(Config)
+    try:
+        merged = OmegaConf.merge(schema, plain)
+    except (ConfigKeyError, ConfigAttributeError) as exc:  # a key the schema does not have (+netwrk.x=1)
+        from pipeline.overrides import nearest_key
+
+        raise ConfigError(f"{exc.full_key}: no such key{nearest_key(str(exc.full_key), schema)}") from exc
     obj = OmegaConf.to_object(merged)
     assert isinstance(obj, Config)
     return obj
