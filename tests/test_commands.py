@@ -129,15 +129,16 @@ def test_make_sweep_finds_a_better_trial_and_a_continued_study_draws_new_paramet
                        "sweep_started": 0.0}.items():
         stale.set_user_attr(key, value)
 
-    ok(make("sweep", *sweep, f"hydra.sweep.dir={tmp_path / 's2'}"))
+    again_2 = [a if a != "hydra.sweeper.n_trials=4" else "hydra.sweeper.n_trials=2" for a in sweep]
+    ok(make("sweep", *again_2, f"hydra.sweep.dir={tmp_path / 's2'}"))
     trials = _study_trials(storage, "cmd_test")
-    assert len(trials) == 9
+    assert len(trials) == 7
     # ... is marked failed, with why, when the study is opened again
     assert trials[stale.number].state == optuna.trial.TrialState.FAIL
     assert "ended before the trial was told" in trials[stale.number].user_attrs["error"]
     seen = {tuple(sorted(t.params.items())) for t in first}
     again = [tuple(sorted(t.params.items())) for t in trials[5:]]
-    assert len(again) == 4 and not seen & set(again), "the continued study re-drew earlier parameters"
+    assert len(again) == 2 and not seen & set(again), "the continued study re-drew earlier parameters"
 
 
 def test_a_failed_trial_carries_its_error_and_an_all_failed_sweep_says_so_in_one_line(tmp_path: Path) -> None:

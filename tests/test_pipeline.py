@@ -143,6 +143,7 @@ def test_missing_data_is_named(tmp_path: Path) -> None:
     assert not any((tmp_path / d).exists() for d in ("k", "empty", "x", "y"))
 
 
+@pytest.mark.slow  # make test: tests/test_runs.py and tests/test_commands.py run both sweepers
 def test_two_job_multirun_writes_summary(tmp_path: Path) -> None:
     sweep = tmp_path / "sweep"
     tiny = [o for o in TINY if not o.startswith("model.trackers.single")]
@@ -157,6 +158,7 @@ def test_two_job_multirun_writes_summary(tmp_path: Path) -> None:
     assert set(summary["network.sheet.gamma"].astype(str)) == {"0.4", "0.6"}
 
 
+@pytest.mark.slow  # make test: tests/test_runs.py and tests/test_commands.py run both sweepers
 def test_optuna_sweep_records_a_failed_job_and_goes_on(tmp_path: Path) -> None:
     sweep = tmp_path / "optuna"
     tiny = [o for o in TINY if not o.startswith("model.trackers.single")]
