@@ -48,7 +48,6 @@ __all__ = [
     "Evaluation",
     "draw_velocities",
     "evaluate_genome",
-    "genome_fitness",
     "params_from_genome",
     "ring_fitness",
     "sheet_fitness",
@@ -212,19 +211,6 @@ def _sheet(sheet_params: NetworkParams, ring_params: NetworkParams, v: ArrayLike
         return Evaluation(COLLAPSED, str(exc))
     x, y, _ = integrate(va, wa)
     return _finite(float(np.sum(np.abs(res.x - x) + np.abs(res.y - y))))
-
-
-def genome_fitness(
-    target: str,
-    genome: Mapping[str, Any],
-    base: NetworkParams,
-    ring: NetworkParams,
-    v: ArrayLike,
-    w: ArrayLike,
-    config: TrackerConfig,
-) -> float:
-    """Fitness f(P_i) of one genome (Algorithm 1, line 3); :func:`evaluate_genome` without the reason."""
-    return evaluate_genome(target, genome, base, ring, v, w, config).fitness
 
 
 def evaluate_genome(

@@ -222,7 +222,7 @@ def _check_fitness_trackers(cfg: Config) -> None:
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class FitnessContext:
-    """What every fitness task of one generation shares (see :func:`mcan.fitness.genome_fitness`)."""
+    """What every fitness task of one generation shares (see :func:`mcan.fitness.evaluate_genome`)."""
 
     target: Net
     base: NetworkParams
