@@ -33,6 +33,7 @@ folder gets its own ``tracking.json`` (store, experiment, run id, link) and ``tr
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import math
@@ -504,7 +505,9 @@ class Tracker:
             rec = _read_json(self._folder / RECORD)
             _write_json(self._folder / RECORD, {**(rec if isinstance(rec, dict) else {}),
                                                 "start_s": round(self.start_s, 3), "wait_s": round(wait, 3)})
-        say = _file_only if quiet else log.log
+        from pipeline.logfile import to_log_file
+
+        say = functools.partial(to_log_file, log.name) if quiet else log.log
         if done:
             say(logging.INFO, "tracking: MLflow run %s (%s) in %s", self._run_id, MLFLOW_STATUS.get(status, "KILLED"),
                 self._uri)
@@ -516,14 +519,6 @@ class Tracker:
         say(logging.INFO, "tracking: MLflow run %s (%s) in %s, completed in the background (after %.1f s; details: %s)",
             self._run_id or "(being opened)", MLFLOW_STATUS.get(status, "KILLED"), self._uri, wait, details)
         return self._run_id
-
-
-def _file_only(level: int, msg: str, *args: Any) -> None:
-    """Log to the run's log file (the root logger's file handlers) and not to the console."""
-    record = log.makeRecord(log.name, level, __file__, 0, msg, args, None)
-    for handler in logging.getLogger().handlers:
-        if isinstance(handler, logging.FileHandler):
-            handler.handle(record)
 
 
 def _release(proc: subprocess.Popen[bytes]) -> None:

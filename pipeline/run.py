@@ -39,6 +39,7 @@ from pipeline.common import (
     write_text_atomic,
 )
 from pipeline.compute import check_launcher
+from pipeline.logfile import to_log_file
 from pipeline.overrides import check_overrides
 from pipeline.resume import resume_args
 from pipeline.schema import Config, register, to_object
@@ -131,11 +132,7 @@ def _check_objective(res: dict[str, Any]) -> None:
 
 def _log_to_file(line: str, exc: BaseException | None = None) -> None:
     """Append ``line`` (and a traceback for ``exc``) to the run's log file only, not the console."""
-    record = logging.LogRecord("pipeline", logging.ERROR, __file__, 0, line, None,
-                               (type(exc), exc, exc.__traceback__) if exc is not None else None)
-    for handler in logging.getLogger().handlers:
-        if isinstance(handler, logging.FileHandler):
-            handler.handle(record)
+    to_log_file("pipeline", logging.ERROR, "%s", line, exc=exc)
 
 
 def _failed(exc: BaseException, record: RunRecord, multirun: bool, close: Callable[[], object]) -> None:
