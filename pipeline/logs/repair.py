@@ -188,6 +188,8 @@ def _rrd_contents(path: Path) -> tuple[str, str, int | None, str]:
 
 def repair_rrd(path: Path) -> Repaired:
     """Complete a truncated ``.rrd`` and mark it ``cut short``."""
+    if not path.stat().st_size:
+        return _set_aside(path, "0 bytes")
     if rrd_complete(path):
         return Repaired(path, "complete", None, "passes rerun rrd verify")
     import rerun as rr
@@ -227,40 +229,43 @@ def _set_aside(path: Path, why: str) -> Repaired:
     return Repaired(empty, "empty", None, f"{why}: nothing to keep, renamed from {path.name}")
 
 
-def _close_status(folder: Path) -> Repaired | None:
-    """Take a ``running`` status whose process is gone to ``killed``; refuse a run that still runs."""
-    status = read_status(folder)
-    if status is None or status.get("status") != "running":
-        return None
-    alive = process_alive(status)
-    if alive or alive is None:
-        where = "runs" if alive else f"may still run on host {status.get('host')}"
-        raise StageError(f"logs repair: {folder}: its run {where} (pid {status.get('pid')}); repair the files "
-                         "once it has ended")
+def _killed_runs(folder: Path) -> list[tuple[Path, dict[str, object]]]:
+    """The run folders under ``folder`` whose status says ``running`` while their process is gone.
+
+    Raises
+    ------
+    StageError
+        For a run whose process still runs (or may, on another host): its files are not touched.
+    """
+    killed = []
+    for run in sorted({p.parent for p in folder.rglob(STATUS)}):
+        status = read_status(run)
+        if status is None or status.get("status") != "running":
+            continue
+        alive = process_alive(status)
+        if alive is not False:
+            where = "runs" if alive else f"may still run on host {status.get('host')}"
+            raise StageError(f"logs repair: {run}: its run {where} (pid {status.get('pid')}); repair the files "
+                             "once it has ended")
+        killed.append((run, status))
+    return killed
+
+
+def _close_status(run: Path, status: dict[str, object]) -> Repaired:
+    """Take the ``running`` status of a killed run to ``killed``, with the time of the repair."""
     when = datetime.now(UTC).isoformat(timespec="milliseconds")
     status.update(status="killed", repaired=when, error=status.get("error") or {
         "type": "Killed", "message": "the process ended without finishing its record (kill -9, power loss); "
                                      f"logs repaired at {when}"})
-    write_text_atomic(folder / STATUS, json.dumps(status, indent=2, default=str) + "\n")
-    return Repaired(folder / STATUS, "killed", None, f"status running -> killed (pid {status.get('pid')} is gone)")
+    write_text_atomic(run / STATUS, json.dumps(status, indent=2, default=str) + "\n")
+    return Repaired(run / STATUS, "killed", None, f"status running -> killed (pid {status.get('pid')} is gone)")
 
 
 def repair_run(folder: Path) -> list[Repaired]:
     """Repair every ``.mcap`` and ``.rrd`` under ``folder`` and close the status of a killed run in it."""
     if not folder.is_dir():
         raise StageError(f"logs repair: {folder} is not a folder")
-    runs = sorted({p.parent for p in folder.rglob(STATUS)})
-    for run in runs:  # refuse before touching a file of a run that still runs
-        status = read_status(run)
-        if status is not None and status.get("status") == "running" and process_alive(status) is not False:
-            _close_status(run)
-    done: list[Repaired] = []
-    for path in sorted(folder.rglob("*.mcap")):
-        done.append(repair_mcap(path) if path.stat().st_size else _set_aside(path, "0 bytes"))
-    for path in sorted(folder.rglob("*.rrd")):
-        done.append(repair_rrd(path) if path.stat().st_size else _set_aside(path, "0 bytes"))
-    for run in runs:
-        closed = _close_status(run)
-        if closed is not None:
-            done.append(closed)
-    return done
+    killed = _killed_runs(folder)  # before touching a file: a run that still runs is refused
+    done = [repair_mcap(path) for path in sorted(folder.rglob("*.mcap"))]
+    done += [repair_rrd(path) for path in sorted(folder.rglob("*.rrd"))]
+    return done + [_close_status(run, status) for run, status in killed]
