@@ -508,16 +508,12 @@ class Tracker:
                 f"of at most {ring_turn:.4g} rad/step, less than max_turn = {cfg.max_turn:.4g} rad/step"
             )
         # a command of half the sheet or more reads as a move the other way: cap it (with its displacement)
-        half = cfg.size / 2 - 1
-        table = self.sheet_gain
-        capped = comp and table.valid and float(table.command[-1]) > half
-        rep = float(np.interp(half, table.command, table.displacement)) if capped else sheet_max
-        if not comp:
-            rep = min(rep, half)
+        cap = min(cfg.size / 2 - 1, float(self.sheet_gain.command[-1]))
+        rep = float(np.interp(cap, self.sheet_gain.command, self.sheet_gain.displacement)) if comp else cap
         speed = min(cfg.max_speed, rep * cfg.scales[-1])
         if speed == cfg.max_speed:
             speed_note = f"max_speed = {cfg.max_speed:g}"
-        elif rep < sheet_max or (not comp and rep == half):
+        elif rep < sheet_max or (not comp and rep == cfg.size / 2 - 1):
             speed_note = (f"the largest sheet, {cfg.size} neurons at {cfg.scales[-1]:g} m, represents at most "
                           f"{speed:.6g} m/step: a shift of half the sheet decodes as a move the other way; "
                           f"max_speed = {cfg.max_speed:g}")
