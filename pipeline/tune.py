@@ -201,10 +201,10 @@ def _check_fitness_trackers(cfg: Config) -> None:
       when only the sheets are tuned (``ga.target=sheet``).
     """
     nets = TARGETS[cfg.ga.target]
-    sheet, ring = _base(cfg)
+    _, ring = _base(cfg)
     probes: list[tuple[str, Net, NetworkParams, NetworkParams]] = []
-    if "ring" in nets:
-        probes.append((f"ga.ring_sheet_size={cfg.ga.ring_sheet_size}", "ring", sheet, DEFAULT_RING))
+    if "ring" in nets:  # (the ring fitness's sheet is RING_FITNESS_SHEET, whatever sheet is passed)
+        probes.append((f"ga.ring_sheet_size={cfg.ga.ring_sheet_size}", "ring", DEFAULT_SHEET, DEFAULT_RING))
     if "sheet" in nets:
         probes.append(("model.trackers.multi / ga.sheet_v_range", "sheet", DEFAULT_SHEET,
                        ring if "ring" not in nets else DEFAULT_RING))
@@ -264,10 +264,14 @@ def _population_fitness(cfg: Config, net: Net, sheet: NetworkParams, ring: Netwo
     return batch
 
 
+def _reason(message: str) -> str:
+    """A refusal without the network's parameter list that opens it (``ring network (A=9, ...): ...``)."""
+    return message.split("): ", 1)[-1] if message.startswith(("ring network (", "sheet network (")) else message
+
+
 def _refusal_kind(message: str) -> str:
     """A refusal without its numbers and parameter list, so that refusals of one kind count together."""
-    reason = message.split("): ", 1)[-1] if message.startswith(("ring network (", "sheet network (")) else message
-    return re.sub(r"[-+]?(\d+\.?\d*|\.\d+)(e[-+]?\d+)?", "#", reason)
+    return re.sub(r"[-+]?(\d+\.?\d*|\.\d+)(e[-+]?\d+)?", "#", _reason(message))
 
 
 def _collapse_message(cfg: Config, net: Net, generation: int, base: NetworkParams,
@@ -275,8 +279,7 @@ def _collapse_message(cfg: Config, net: Net, generation: int, base: NetworkParam
     """One line: the generation, the most common refusal (with an example), the genes and what to change."""
     kinds = Counter(_refusal_kind(e.refusal or "") for e in evals)
     kind, count = kinds.most_common(1)[0]
-    example = next(e.refusal for e in evals if _refusal_kind(e.refusal or "") == kind) or ""
-    example = example.split("): ", 1)[-1] if example.startswith(("ring network (", "sheet network (")) else example
+    example = _reason(next(e.refusal for e in evals if _refusal_kind(e.refusal or "") == kind) or "")
     genes = _genes(cfg, net)
     tuned = ", ".join(f"{g.name} in [{g.low:g}, {g.high:g}]" for g in genes)
     fixed = ", ".join(f"{k}={v:g}" for k, v in base.to_dict().items() if k not in {g.name for g in genes})

@@ -108,7 +108,6 @@ def check_model(cfg: Config) -> None:
         except ConfigError as exc:
             if "ring_neurons" in str(exc):
                 raise _named("model", {"ring_neurons": cfg.model.ring_neurons}, exc) from exc
-
             raise _named(f"model.trackers.{name}", {"scales": list(spec.scales), "size": spec.size}, exc) from exc
         if cfg.model.max_speed > tc.representable_speed:
             raise ConfigError(
