@@ -1,11 +1,13 @@
-"""The command line's overrides, composed before Hydra runs, so that a mistake is one plain line.
+"""A bad command-line override, said in one plain line.
 
 Hydra reports a bad override (a misspelled key, an unknown group option, a value of the wrong
-type) with several lines of its own, exit code 1, and for a multirun only once the sweep has
-started. :func:`check_overrides` composes the same configuration first (for a sweep, with the
-first value of every swept key) and raises a :class:`~mcan.errors.ConfigError` that names the
-override and, for a misspelled key, the nearest valid key; an unknown option lists the group's
-options (without the schema's internal ``base_*`` entries).
+type) with several lines of its own and exit code 1. :func:`pipeline.run.cli` holds what Hydra
+writes to stderr while it composes; when composing fails, :func:`check_overrides` composes the
+same configuration again (for a sweep, with the first value of every swept key) and raises a
+:class:`~mcan.errors.ConfigError` that names the override and, for a misspelled key, the nearest
+valid key; an unknown option lists the group's options (without the schema's internal
+``base_*`` entries). A good run composes once, as before. With Hydra's informational flags
+(``--help``, ``--cfg``, ...) Hydra's own report is kept.
 """
 
 from __future__ import annotations
