@@ -31,21 +31,18 @@ import contextlib
 import json
 import logging
 import math
-import os
-import socket
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import optuna
-import psutil
 from hydra.core.utils import JobReturn, JobStatus
 from hydra.utils import instantiate
 from hydra_plugins.hydra_optuna_sweeper._impl import OptunaSweeperImpl
 from omegaconf import DictConfig
 from optuna.trial import Trial, TrialState
 
-from pipeline.status import read_status
+from pipeline.status import process_alive, read_status, this_process
 
 __all__ = ["StudySweeperImpl", "mark_stale_trials"]
 
@@ -53,18 +50,17 @@ log = logging.getLogger("pipeline.sweep")
 
 
 def _this_process() -> dict[str, Any]:
-    return {"sweep_pid": os.getpid(), "sweep_host": socket.gethostname(),
-            "sweep_started": psutil.Process().create_time()}
+    """This sweep process, as the user attributes of its trials (``sweep_pid``, ``sweep_host``, ``sweep_started``)."""
+    me = this_process()
+    return {"sweep_pid": me["pid"], "sweep_host": me["host"], "sweep_started": me["pid_started"]}
 
 
 def _gone(attrs: dict[str, Any]) -> bool:
     """Whether the sweep process recorded in a trial's user attributes is gone (on this host only)."""
-    if attrs.get("sweep_host") != socket.gethostname() or "sweep_pid" not in attrs:
+    if "sweep_pid" not in attrs:
         return False
-    try:
-        return bool(psutil.Process(int(attrs["sweep_pid"])).create_time() != attrs.get("sweep_started"))
-    except psutil.NoSuchProcess:
-        return True
+    return process_alive({"pid": attrs["sweep_pid"], "host": attrs.get("sweep_host"),
+                          "pid_started": attrs.get("sweep_started")}) is False
 
 
 def mark_stale_trials(study: optuna.Study) -> int:

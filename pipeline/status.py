@@ -34,7 +34,7 @@ import psutil
 from pipeline.files import write_text_atomic
 from pipeline.provenance import git_info, package_versions
 
-__all__ = ["STATUS", "RunRecord", "command_line", "process_alive", "read_status"]
+__all__ = ["STATUS", "RunRecord", "command_line", "process_alive", "read_status", "this_process"]
 
 STATUS = "status.json"
 
@@ -59,6 +59,11 @@ def read_status(run_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
     except (OSError, ValueError):
         return None
     return data if isinstance(data, dict) else None
+
+
+def this_process() -> dict[str, Any]:
+    """``pid``, ``host`` and ``pid_started`` (the start time, s since the epoch) of this process."""
+    return {"pid": os.getpid(), "host": socket.gethostname(), "pid_started": psutil.Process().create_time()}
 
 
 def process_alive(record: dict[str, Any]) -> bool | None:
@@ -99,8 +104,7 @@ class RunRecord:
             "status": "running", "error": None, "started": _now(), "ended": None, "duration_s": None,
             "command": command_line(), "overrides": list(overrides), "cwd": str(Path.cwd()),
             "run_dir": str(run_dir.resolve()), "git": git_info(), "versions": package_versions(),
-            "pid": os.getpid(), "host": socket.gethostname(), "pid_started": psutil.Process().create_time(),
-            **(extra or {}),
+            **this_process(), **(extra or {}),
         }
         if attempts:
             data["attempts"] = attempts
