@@ -35,6 +35,9 @@ hydra:
     # starts (a bad override then ends as one line: pipeline/overrides.py)
     stderr:
       _target_: pipeline.run.StderrRelease
+    # a sweep through the Ray launcher: its cluster answers before any job is launched
+    launcher:
+      _target_: pipeline.compute.LauncherReachable
     # every multirun is one MLflow parent run, each job a child run (tracking=off: none); listed
     # first so that it ends last (Hydra ends callbacks in reverse), after summary.csv is written
     tracking:

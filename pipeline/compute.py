@@ -19,10 +19,12 @@ advances it through ``on_done`` as results arrive.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import logging
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -32,7 +34,11 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from types import FrameType
 from typing import Any, TypeVar
+
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig, OmegaConf
 
 from mcan.errors import ConfigError
 from pipeline.schema import ComputeConf, Config
@@ -40,7 +46,9 @@ from pipeline.schema import ComputeConf, Config
 __all__ = [
     "BACKENDS",
     "LAUNCHERS",
+    "LauncherReachable",
     "check_compute",
+    "check_compute_reachable",
     "check_launcher",
     "local_ray_cluster",
     "map_tasks",
@@ -146,10 +154,57 @@ def map_tasks(
     return _map_local(n, fn, context, tasks, order, done)
 
 
-def _indexed(fn: Callable[[C, T], R], context: C, i: int, task: T, parent: int | None = None) -> tuple[int, R]:
-    if parent is not None:
-        _watch_parent(parent)
-    return i, fn(context, task)
+# ------------------------------------------------------------------------------------------
+# local worker processes
+# ------------------------------------------------------------------------------------------
+#: How long a stopped map waits for the tasks in progress to finish their files (s); then the
+#: workers are killed and their files are left for ``python -m pipeline.logs repair``.
+STOP_GRACE_S = 60.0
+_IDLE_WORKER_S = 300.0  # an idle worker process stays this long for the next map (a GA's next generation)
+
+
+class _Stopped:
+    """What a task returns in place of its result when a stop signal reached its worker."""
+
+
+#: In a worker process: [stop signal received, a task is running].
+_WORKER = {"stop": False, "busy": False}
+
+
+def _worker_init(parent: int) -> None:
+    """In a new worker process: watch the parent, and turn SIGINT/SIGTERM into a clean stop.
+
+    The first stop signal ends the task in progress with :class:`~pipeline.common.Interrupted`
+    (so its files are finished, as in a single process) and makes every later task return at
+    once; signals while idle, and repeated ones, only mark the stop.
+    """
+    _watch_parent(parent)
+    signal.signal(signal.SIGINT, _on_worker_signal)
+    signal.signal(signal.SIGTERM, _on_worker_signal)
+
+
+def _on_worker_signal(signum: int, frame: FrameType | None) -> None:
+    first = not _WORKER["stop"]
+    _WORKER["stop"] = True
+    if first and _WORKER["busy"]:
+        from pipeline.common import Interrupted, Terminated
+
+        raise Terminated("terminated (SIGTERM)") if signum == signal.SIGTERM else Interrupted("interrupted")
+
+
+def _indexed(fn: Callable[[C, T], R], context: C, i: int, task: T) -> tuple[int, R | _Stopped]:
+    """Run one task in a worker; ``_Stopped`` once a stop signal arrived."""
+    if _WORKER["stop"]:
+        return i, _Stopped()
+    _WORKER["busy"] = True
+    try:
+        return i, fn(context, task)
+    except KeyboardInterrupt:
+        if not _WORKER["stop"]:
+            raise
+        return i, _Stopped()
+    finally:
+        _WORKER["busy"] = False
 
 
 _WATCHED: list[int] = []  # the parent this worker process watches (set once per worker)
@@ -174,20 +229,139 @@ def _watch_parent(parent: int) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
+class _StopRequest:
+    """The stop signals the calling process received while a map ran (main thread only).
+
+    The first SIGINT or SIGTERM calls ``on_stop`` (which asks the tasks in progress to finish
+    their files) and is raised by :meth:`deliver` once they have; a second one, or tasks still
+    running :data:`STOP_GRACE_S` later, make :attr:`now` true.
+    """
+
+    def __init__(self, on_stop: Callable[[], None]) -> None:
+        self.signals: list[int] = []
+        self.at = 0.0
+        self.on_stop = on_stop
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._on_signal) for s in _STOP_SIGNALS}
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, h in self._previous.items():
+            signal.signal(s, h)
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        self.signals.append(signum)
+        if len(self.signals) > 1:  # asked twice: stop now, the workers' files are left for repair
+            return
+        self.at = time.monotonic()
+        self.on_stop()
+        log.info("stopping: the tasks in progress finish their files (up to %.0f s; press Ctrl-C again to stop "
+                 "at once)", STOP_GRACE_S)
+
+    @property
+    def now(self) -> bool:
+        """Stop at once: asked twice, or the tasks in progress took longer than :data:`STOP_GRACE_S`."""
+        return len(self.signals) > 1 or (bool(self.signals) and time.monotonic() - self.at > STOP_GRACE_S)
+
+    def deliver(self) -> None:
+        """Raise what the first signal means in this process (its handler before the map)."""
+        signum = self.signals[0]
+        handler = self._previous.get(signum, signal.default_int_handler)
+        if callable(handler):
+            handler(signum, None)
+        raise KeyboardInterrupt(f"stopped by signal {signal.Signals(signum).name}")
+
+
+class _StopNow(Exception):
+    """A second stop signal: end the map at once."""
+
+
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
 def _map_local(n: int, fn: Callable[[C, T], R], context: C, tasks: list[T], order: list[int],
                done: Callable[[], None]) -> list[R]:
-    from joblib import Parallel, delayed
+    """Run the tasks on ``n`` loky worker processes (reused between maps).
 
+    A SIGINT or SIGTERM of this process is passed on to the workers, whose tasks in progress
+    finish their files; once they have returned, the signal is raised here as it would be with
+    one process. An exception in one task stops the others the same way before it is raised.
+    """
+    from joblib.externals.loky import get_reusable_executor
+
+    ex = get_reusable_executor(max_workers=n, timeout=_IDLE_WORKER_S, initializer=_worker_init,
+                               initargs=(os.getpid(),))
     results: dict[int, R] = {}
-    par = Parallel(n_jobs=n, backend="loky", return_as="generator_unordered", batch_size=1)
-    me = os.getpid()
-    gen: Iterator[tuple[int, R]] = par(delayed(_indexed)(fn, context, i, tasks[i], me) for i in order)
-    for i, r in gen:
-        results[i] = r
-        done()
+    with _StopRequest(lambda: _signal_workers(ex, signal.SIGTERM)) as stop:
+        futures = [ex.submit(_indexed, fn, context, i, tasks[i]) for i in order]
+        try:
+            error = _collect(futures, results, stop, done)
+        except _StopNow:
+            _kill_workers(ex)
+            raise KeyboardInterrupt("stopped at once; the files being written are left for "
+                                    "`python -m pipeline.logs repair`") from None
+    if stop.signals or error is not None:
+        ex.shutdown(wait=True)  # its workers keep the stop mark: the next map starts new ones
+    if stop.signals:
+        stop.deliver()
+    if error is not None:
+        raise error
     return [results[i] for i in range(len(tasks))]
 
 
+def _collect(futures: list[Any], results: dict[int, Any], stop: _StopRequest,
+             done: Callable[[], None]) -> BaseException | None:
+    """Gather results as tasks finish; on a stop or an error, cancel what has not started and wait
+    for the rest. Returns the first task error (``None`` if none)."""
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    error: BaseException | None = None
+    pending = set(futures)
+    while pending:
+        finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+        for fut in finished:
+            if fut.cancelled():
+                continue
+            exc = fut.exception()
+            if exc is not None:
+                if error is None:
+                    error = exc
+                    stop.on_stop()
+                    for other in pending:
+                        other.cancel()
+                continue
+            i, r = fut.result()
+            if not isinstance(r, _Stopped):
+                results[i] = r
+                done()
+        if stop.signals:
+            for fut in pending:
+                fut.cancel()
+            if stop.now:
+                raise _StopNow
+    return error
+
+
+def _signal_workers(ex: Any, signum: int) -> None:
+    """Send ``signum`` to every worker process of the executor ``ex`` (one that already ended is skipped)."""
+    for pid in list(getattr(ex, "_processes", {})):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signum)
+
+
+def _kill_workers(ex: Any) -> None:
+    """Stop every worker of ``ex`` now (SIGKILL) and drop the executor."""
+    _signal_workers(ex, signal.SIGKILL)
+    with contextlib.suppress(Exception):
+        ex.shutdown(wait=False, kill_workers=True)
+
+
+#: Keeps a Ray node on 127.0.0.1: with it Ray does not swap 127.0.0.1 for the machine's
+#: network address, and its GCS, raylet, agents and workers listen on loopback only.
+_LOOPBACK_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 _RAY_ADDRESS: list[str] = []  # the address this process connected Ray to (empty: not connected by us)
 _REMOTES: dict[tuple[Any, ...], Any] = {}  # Ray remote functions made by _map_ray
 
@@ -212,6 +386,9 @@ def ray_connect(address: str) -> None:
         _REMOTES.clear()
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     _check_reachable(address)
+    if address == "local" or _loopback(address):
+        _stay_on_loopback()
+    keep = signal.getsignal(signal.SIGTERM) if threading.current_thread() is threading.main_thread() else None
     try:
         ray.init(address=None if address == "local" else address, include_dashboard=False,
                  logging_level=logging.WARNING, log_to_driver=True,
@@ -221,21 +398,87 @@ def ray_connect(address: str) -> None:
             f"compute.address={address!r}: no Ray cluster reachable ({exc}). Start one with "
             "`ray start --head` (or pass compute.address=local for a private one on this machine)"
         ) from exc
+    finally:
+        if keep is not None:  # ray.init replaces the SIGTERM handler with one that exits with code 15
+            signal.signal(signal.SIGTERM, keep)
     _RAY_ADDRESS[:] = [address]
 
 
-def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
-    """A ``host:port`` (or ``ray://host:port``) address answers on TCP; Ray itself retries for minutes."""
+def _check_reachable(address: str, timeout_s: float = 5.0, key: str = "compute.address") -> None:
+    """A ``host:port`` (or ``ray://host:port``) address answers, and answers as a Ray service does.
+
+    Ray itself retries for minutes against an address where nothing, or a service other than
+    Ray, listens; this check takes at most about ``2 * timeout_s``: a TCP connection, then a
+    gRPC channel (Ray's GCS and its client server both speak gRPC).
+    """
     if address in ("auto", "local"):
         return
     host, _, port = address.removeprefix("ray://").rpartition(":")
     if not host or not port.isdigit():
-        raise ConfigError(f"compute.address={address!r}: give auto, local, host:port or ray://host:port")
+        raise ConfigError(f"{key}={address!r}: give auto, local, host:port or ray://host:port")
     try:
         socket.create_connection((host, int(port)), timeout=timeout_s).close()
     except OSError as exc:
-        raise ConfigError(f"compute.address={address!r}: nothing answers there ({exc}); start the cluster with "
+        raise ConfigError(f"{key}={address!r}: nothing answers there ({exc}); start the cluster with "
                           "`ray start --head --port=<port>` on that host, or give its address") from exc
+    import grpc
+
+    channel = grpc.insecure_channel(f"{host}:{port}")
+    try:
+        grpc.channel_ready_future(channel).result(timeout=timeout_s)
+    except grpc.FutureTimeoutError:
+        raise ConfigError(f"{key}={address!r}: a service answers there, but not as Ray does (no gRPC "
+                          f"answer in {timeout_s:.0f} s); give the address `ray start --head` printed") from None
+    finally:
+        channel.close()
+
+
+def _loopback(address: str) -> bool:
+    host = address.removeprefix("ray://").rpartition(":")[0]
+    return host in ("127.0.0.1", "localhost", "::1", "[::1]")
+
+
+def _stay_on_loopback() -> None:
+    """Keep this driver (and a private Ray instance) on 127.0.0.1 for a cluster on this machine's
+    loopback; Ray reads the setting when imported, so an imported Ray is told too."""
+    os.environ.update(_LOOPBACK_ENV)
+    from ray._private import ray_constants
+
+    ray_constants.ENABLE_RAY_CLUSTER = False
+
+
+def check_compute_reachable(cfg: Config) -> None:
+    """``compute=ray``: connect to the cluster before any stage works, when a stage will use it.
+
+    Raises
+    ------
+    ConfigError
+        The address answers with nothing, or with something other than Ray (within seconds).
+    """
+    if cfg.compute.backend == "ray" and {"track", "tune"} & set(cfg.stages):
+        ray_connect(cfg.compute.address)
+
+
+class LauncherReachable(Callback):
+    """Hydra callback: a sweep through the Ray launcher (``+cluster=ray``) checks that its
+    ``hydra.launcher.ray.init.address`` answers as Ray does before any job is launched (the
+    launcher would otherwise retry for minutes). A problem is one line and exit code 2."""
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        launcher = config.hydra.launcher
+        if "RayLauncher" not in str(launcher.get("_target_", "")):
+            return
+        address = OmegaConf.select(launcher, "ray.init.address")
+        if address is None:
+            return
+        try:
+            _check_reachable(str(address), key="hydra.launcher.ray.init.address")
+        except ConfigError as exc:
+            from pipeline.run import release_stderr
+
+            release_stderr()
+            print(f"error: {exc}", file=sys.stderr)
+            raise SystemExit(2) from None
 
 
 def ray_disconnect() -> None:
@@ -250,6 +493,9 @@ def ray_disconnect() -> None:
 
 def _map_ray(compute: ComputeConf, fn: Callable[[C, T], R], context: C, tasks: list[T], order: list[int],
              done: Callable[[], None]) -> list[R]:
+    """Run the tasks as Ray tasks. A SIGINT or SIGTERM (or a task's error) cancels the tasks, which
+    raises ``KeyboardInterrupt`` in those in progress so that they finish their files; once they
+    have ended, the signal is raised here (the error re-raised) as with local workers."""
     import ray
 
     ray_connect(compute.address)
@@ -259,14 +505,35 @@ def _map_ray(compute: ComputeConf, fn: Callable[[C, T], R], context: C, tasks: l
     remote = _REMOTES[key]
     ctx_ref = ray.put(context)
     position = {remote.remote(ctx_ref, tasks[i]): i for i in order}
-    refs = list(position)
     results: dict[int, Any] = {}
-    pending = list(refs)
-    while pending:
-        ready, pending = ray.wait(pending, num_returns=1)
-        for ref in ready:
-            results[position[ref]] = ray.get(ref)
-            done()
+    pending = list(position)
+    error: BaseException | None = None
+
+    def cancel() -> None:
+        for ref in pending:
+            ray.cancel(ref)
+
+    with _StopRequest(cancel) as stop:
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=len(pending), timeout=0.5, fetch_local=False)
+            for ref in ready:
+                try:
+                    results[position[ref]] = ray.get(ref)
+                except ray.exceptions.TaskCancelledError:
+                    continue
+                except Exception as exc:  # a task's own error (RayTaskError), raised once the others end
+                    if error is None and not stop.signals:
+                        error = exc
+                        cancel()
+                    continue
+                done()
+            if stop.now:
+                raise KeyboardInterrupt("stopped at once; the files being written are left for "
+                                        "`python -m pipeline.logs repair`")
+    if stop.signals:
+        stop.deliver()
+    if error is not None:
+        raise error
     return [results[i] for i in range(len(tasks))]
 
 
@@ -289,7 +556,7 @@ def local_ray_cluster(num_cpus: int = 2, *, port: int | None = None, cwd: str | 
     port = port or _free_port()
     tmp = tempfile.mkdtemp(prefix="ray", dir="/tmp")
     log_path = Path(tmp) / "ray_start.log"
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", **_LOOPBACK_ENV}
     cmd = [str(Path(sys.executable).with_name("ray")), "start", "--head", "--block", "--node-ip-address=127.0.0.1",
            f"--port={port}", f"--num-cpus={num_cpus}", "--include-dashboard=false", f"--temp-dir={tmp}",
            "--disable-usage-stats"]

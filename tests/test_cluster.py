@@ -11,17 +11,23 @@ cores). Marked slow (``make test-all``): the GA on Ray and the submitit sweep.
 
 from __future__ import annotations
 
+import contextlib
+import ipaddress
 import json
+import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pandas as pd
+import psutil
 import pytest
 import yaml
 from hydra import compose, initialize_config_dir
 from outcomes import TINY_BOUND, assert_the_ga_did_its_job, assert_tracked
+from test_logs_mcap import read_mcap
 
 from pipeline.compute import local_ray_cluster, ray_disconnect
 from pipeline.run import CONF_DIR, run
@@ -74,6 +80,54 @@ def test_track_on_ray_matches_one_process(tmp_path: Path, cluster: str) -> None:
     for f in sorted((tmp_path / "local" / "estimates").rglob("*.parquet")):
         assert (tmp_path / "ray" / f.relative_to(tmp_path / "local")).read_bytes() == f.read_bytes()
     assert on_ray["objective"] == local["objective"]
+
+
+def _on_loopback(ip: str) -> bool:
+    addr = ipaddress.ip_address(ip)
+    return bool((getattr(addr, "ipv4_mapped", None) or addr).is_loopback)  # ::ffff:127.0.0.1 as 127.0.0.1
+
+
+def test_every_listener_of_the_cluster_and_its_driver_is_on_loopback(tmp_path: Path, cluster: str) -> None:
+    run(cfg_of(*TINY, "data.n_drives=1", "compute=ray", f"compute.address={cluster}"), tmp_path / "run")
+    assert_tracked(tmp_path / "run", TINY_BOUND)  # the cluster did the work
+    me = psutil.Process()
+    listening = []
+    for proc in [me, *me.children(recursive=True)]:  # this driver, `ray start` and every Ray process under it
+        with contextlib.suppress(psutil.NoSuchProcess):
+            listening += [(proc.name(), c.laddr) for c in proc.net_connections(kind="tcp")
+                          if c.status == psutil.CONN_LISTEN]
+    names = {name for name, _ in listening}
+    assert {"gcs_server", "raylet"} <= names and int(cluster.rpartition(":")[2]) in {a.port for _, a in listening}
+    outside = [(name, a) for name, a in listening if not _on_loopback(a.ip)]
+    assert not outside, f"listening beyond 127.0.0.1: {outside}"
+
+
+def test_sigterm_on_ray_finishes_the_files_exits_143_and_is_on_record(tmp_path: Path, cluster: str) -> None:
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline", "data.n_drives=2", "data.length_km=80", "progress=false",
+                             "tracking=off", "data.plot_map=false", "compute=ray", f"compute.address={cluster}",
+                             f"hydra.run.dir={run_dir}"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and proc.poll() is None and len(list(run_dir.glob("logs/*/*/run.mcap"))) < 2:
+            time.sleep(0.1)
+        time.sleep(0.5)
+        assert proc.poll() is None, "the run ended before it could be stopped"
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 143 and "Traceback" not in err, err[-3000:]
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "interrupted"
+    stops = []
+    for path in sorted(run_dir.glob("logs/*/*/run.mcap")):  # finished by the Ray tasks that wrote them
+        counts, msgs, meta, _ = read_mcap(path)
+        assert {t: len(m) for t, m in msgs.items()} == counts, path
+        stops.append(meta["status"]["status"])
+    assert "interrupted" in stops and set(stops) <= {"ok", "interrupted"}, stops
 
 
 @pytest.mark.slow

@@ -3,9 +3,13 @@ the number of worker processes, run logs one pair of files per drive, launchers 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
+import subprocess
+import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pandas as pd
@@ -18,6 +22,7 @@ from pipeline.compute import LAUNCHERS, check_compute, check_launcher, map_tasks
 from pipeline.run import CONF_DIR, run
 from pipeline.schema import ComputeConf, register, to_object
 
+ROOT = Path(__file__).resolve().parents[1]
 TINY = ["data.n_drives=2", "data.length_km=0.6", "data.plot_map=false", "progress=false", "report.figures=false",
         "model.trackers.single.size=48", "model.trackers.multi.size=32"]
 
@@ -32,6 +37,19 @@ def _slow_square(scale: float, x: int) -> tuple[int, int]:
     """Later tasks finish first: the result order must still be the task order."""
     time.sleep(scale * (5 - x))
     return x * x, os.getpid()
+
+
+def _fail_or_wait(folder: str, x: int) -> int:
+    """Task 0 fails at once; the others would write a file after 20 s unless they are stopped."""
+    if x == 0:
+        raise ValueError("task 0 is broken")
+    try:
+        time.sleep(20)
+    except KeyboardInterrupt:
+        (Path(folder) / f"stopped_{x}").write_text("")
+        raise
+    (Path(folder) / f"finished_{x}").write_text("")
+    return x
 
 
 @pytest.mark.parametrize(
@@ -66,6 +84,14 @@ def test_map_tasks_returns_results_in_task_order_from_several_workers() -> None:
     serial = map_tasks(ComputeConf(n_jobs=1), _slow_square, 0.0, list(range(5)))
     assert {pid for _, pid in serial} == {os.getpid()}  # n_jobs=1: no workers
     assert map_tasks(ComputeConf(n_jobs=2), _slow_square, 0.0, []) == []
+
+
+def test_a_failing_task_stops_the_others_and_its_error_is_raised(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="task 0 is broken"):
+        map_tasks(ComputeConf(n_jobs=2), _fail_or_wait, str(tmp_path), [1, 0, 2, 3])
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert "stopped_1" in names and not [n for n in names if n.startswith("finished")], names  # stopped, not run out
+    assert [r for r, _ in map_tasks(ComputeConf(n_jobs=2), _slow_square, 0.0, [1, 2])] == [1, 4]  # new workers
 
 
 def _estimates(run_dir: Path) -> dict[str, bytes]:
@@ -115,11 +141,51 @@ def test_an_unreachable_ray_address_is_named_at_once(tmp_path: Path) -> None:
     assert time.perf_counter() - t < 30
 
 
+@pytest.fixture
+def not_ray() -> Iterator[int]:
+    """A port where an HTTP server, not Ray, answers (stopped by its PID)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    server = subprocess.Popen([sys.executable, "-m", "http.server", str(port), "--bind", "127.0.0.1"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
+                break
+            time.sleep(0.1)
+        yield port
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+
+
+@pytest.mark.parametrize(("args", "key", "said"), [
+    (["compute=ray", "compute.address=127.0.0.1:1"], "compute.address='127.0.0.1:1'", "nothing answers there"),
+    (["compute=ray", "compute.address=127.0.0.1:{port}"], "compute.address='127.0.0.1:{port}'", "not as Ray does"),
+    (["--multirun", "experiment=grid_sweep", "+cluster=ray", "hydra.launcher.ray.init.address=127.0.0.1:{port}"],
+     "hydra.launcher.ray.init.address='127.0.0.1:{port}'", "not as Ray does"),
+    (["--multirun", "experiment=grid_sweep", "+cluster=ray", "hydra.launcher.ray.init.address=127.0.0.1:1"],
+     "hydra.launcher.ray.init.address='127.0.0.1:1'", "nothing answers there"),
+])
+def test_a_ray_address_that_does_not_answer_as_ray_is_one_line_before_any_work(
+        tmp_path: Path, not_ray: int, args: list[str], key: str, said: str) -> None:
+    out_dir = tmp_path / "out"
+    argv = [a.format(port=not_ray) for a in args]
+    where = f"hydra.sweep.dir={out_dir}" if "--multirun" in argv else f"hydra.run.dir={out_dir}"
+    res = subprocess.run([sys.executable, "-m", "pipeline", *argv, "tracking=off", where], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120, check=False)
+    assert res.returncode == 2, res.stderr[-2000:]
+    first, *rest = res.stderr.strip().splitlines()
+    assert first.startswith(f"error: {key.format(port=not_ray)}: ") and said in first, res.stderr
+    assert len(rest) <= 1 and "Traceback" not in res.stderr
+    assert not (out_dir / "data").exists() and not list(out_dir.glob("*/data"))  # nothing generated
+
+
 def test_kill_9_of_the_main_process_ends_its_workers(tmp_path: Path) -> None:
     """The worker processes of ``compute=local`` end within seconds of their parent's kill -9."""
     import signal
-    import subprocess
-    import sys
 
     import psutil
 

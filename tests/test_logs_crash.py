@@ -210,3 +210,51 @@ def test_ctrl_c_during_a_write_keeps_the_summary_true(tmp_path: Path) -> None:
     st = steps_of(msgs)["step"]
     np.testing.assert_array_equal(st, np.arange(st.size))  # the interrupted block was written whole
     assert st[-1] > 300 and meta["status"]["status"] == "interrupted"
+
+
+def _stop_a_run_with_two_workers(tmp: Path, sig: signal.Signals, to_group: bool) -> tuple[subprocess.Popen[str], str,
+                                                                                           Path]:
+    """Start a run with two worker processes, wait until both write run logs, then send ``sig``
+    (to the whole process group, as a terminal's Ctrl-C does, or to the main process only)."""
+    run_dir = tmp / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline", "data.n_drives=2", "data.length_km=80", "progress=false",
+                             "tracking=off", "data.plot_map=false", "compute.n_jobs=2", f"hydra.run.dir={run_dir}"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(tmp),
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and proc.poll() is None:
+            if len(list(run_dir.glob("logs/*/*/run.mcap"))) >= 2:
+                break
+            time.sleep(0.1)
+        time.sleep(0.5)
+        assert proc.poll() is None, "the run ended before it could be stopped"
+        os.killpg(proc.pid, sig) if to_group else proc.send_signal(sig)
+        _, err = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    return proc, err, run_dir
+
+
+@pytest.mark.parametrize(("sig", "to_group", "code"), [(signal.SIGINT, True, 130), (signal.SIGTERM, False, 143)])
+def test_a_stopped_run_with_several_workers_finishes_every_file(tmp_path: Path, sig: signal.Signals, to_group: bool,
+                                                               code: int) -> None:
+    proc, err, run_dir = _stop_a_run_with_two_workers(tmp_path, sig, to_group)
+    assert proc.returncode == code and "Traceback" not in err, err[-3000:]
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "interrupted"
+    mcaps, rrds = sorted(run_dir.glob("logs/*/*/run.mcap")), sorted(run_dir.glob("logs/*/*/run.rrd"))
+    assert len(mcaps) >= 2 and len(rrds) == len(mcaps)
+    stops = []
+    for path in mcaps:  # every file finished by its own writer: summary, counts and a final status
+        counts, msgs, meta, _ = read_mcap(path)
+        assert {t: len(m) for t, m in msgs.items()} == counts, path
+        assert meta["status"]["status"] in ("ok", "interrupted"), (path, meta["status"])
+        stops.append(meta["status"]["status"])
+    assert "interrupted" in stops, stops  # a worker was stopped mid-drive
+    for path in rrds:
+        assert _verify(path, tmp_path).returncode == 0, path
+        _, run = _rrd_steps(path)
+        assert "interrupted" in run or "ok" in run
+    assert not [p for p in psutil.process_iter(["ppid"]) if p.info["ppid"] == proc.pid]  # no worker left behind
