@@ -258,3 +258,38 @@ def test_a_stopped_run_with_several_workers_finishes_every_file(tmp_path: Path, 
         _, run = _rrd_steps(path)
         assert "interrupted" in run or "ok" in run
     assert not [p for p in psutil.process_iter(["ppid"]) if p.info["ppid"] == proc.pid]  # no worker left behind
+
+
+def _killed_pair(tmp: Path, blocks: int = 6) -> Path:
+    """A drive's .mcap and .rrd as a kill -9 leaves them (no summary, no footer)."""
+    out = tmp / "killed" / "logs" / "multi" / "long_0"
+    proc = _start(tmp, out)
+    try:
+        _wait_blocks(proc, blocks)
+        time.sleep(1.0)  # the Rerun sink's flush: the .rrd holds several blocks
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.communicate(timeout=60)
+    return out
+
+
+@pytest.mark.parametrize("shorter", ["run.mcap", "run.rrd"])
+def test_repair_cuts_both_files_of_a_drive_at_the_same_step(tmp_path: Path, shorter: str) -> None:
+    out = _killed_pair(tmp_path)
+    short = out / shorter
+    short.write_bytes(short.read_bytes()[: int(short.stat().st_size * 0.6)])  # this one was cut earlier
+    rep = subprocess.run([sys.executable, "-m", "pipeline.logs", "repair", str(out)], cwd=ROOT,
+                         capture_output=True, text=True, env=_env(tmp_path), check=False)
+    assert rep.returncode == 0, rep.stderr
+    counts, msgs, meta, _ = read_mcap(out / "run.mcap")
+    assert {t: len(m) for t, m in msgs.items()} == counts
+    mcap_steps = steps_of(msgs)["step"]
+    np.testing.assert_array_equal(mcap_steps, np.arange(mcap_steps.size))
+    assert _verify(out / "run.rrd", tmp_path).returncode == 0
+    rrd_steps, run = _rrd_steps(out / "run.rrd")
+    assert mcap_steps[-1] > 0 and max(rrd_steps) == mcap_steps[-1], (mcap_steps[-1], max(rrd_steps), rep.stdout)
+    assert int(meta["status"]["steps_in_file"]) == mcap_steps[-1] and f"steps_in_file**: {mcap_steps[-1]}" in run
+    last_tick = max(t for t, _ in msgs["/path/estimate"])
+    assert all(t <= last_tick for m in msgs.values() for t, _ in m)  # nothing after the cut on any topic
+    assert "cut from step" in rep.stdout  # the longer file was cut, and said so
+    assert len(RrdReader(str(out / "run.rrd")).blueprints()) == 1  # the layout survives the cut

@@ -10,7 +10,8 @@ so the repair re-reads them and writes a complete file in place:
 * ``.rrd`` - the recording is merged (``rerun rrd merge``) with a small recording of the same
   id that sets ``/run`` to ``cut short`` and logs the cut in ``/events``.
 
-Files that are already complete are left alone. A file with nothing to keep (0 bytes, or no
+When both files of a drive need a repair, each is cut at the last step both hold, so that the
+two end at the same step. Files that are already complete are left alone. A file with nothing to keep (0 bytes, or no
 MCAP header: the process was killed before its first record) is reported and renamed to
 ``<name>.empty``, so readers of the folder do not stop at it; every other file is still
 repaired. A run folder whose ``status.json`` still says ``running`` while its process is gone
@@ -41,7 +42,8 @@ from pipeline.common import StageError
 from pipeline.files import write_text_atomic
 from pipeline.status import STATUS, process_alive, read_status
 
-__all__ = ["Repaired", "mcap_complete", "repair_mcap", "repair_rrd", "repair_run", "rerun_cli", "rrd_complete"]
+__all__ = ["Repaired", "mcap_complete", "mcap_last_step", "repair_mcap", "repair_rrd", "repair_run", "rerun_cli",
+           "rrd_complete", "rrd_last_step"]
 
 CUT_SHORT = "cut short"
 
@@ -110,22 +112,79 @@ def _last_step(msgs: list[Message], steps_channel: int | None) -> int | None:
     return last
 
 
-def repair_mcap(path: Path) -> Repaired:
-    """Rewrite a truncated MCAP file with a summary and a ``cut short`` status."""
-    if mcap_complete(path):
-        return Repaired(path, "complete", None, "has its summary")
+def _time_of(meta: list[Metadata], step: int) -> int | None:
+    """Unix time (ns) of ``step`` from the ``run`` metadata (``time_origin_ns + step * dt``)."""
+    run = next((dict(m.metadata) for m in meta if m.name == "run"), {})
+    try:
+        return int(run["time_origin_ns"]) + round(step * float(run["dt_s"]) * 1e9)
+    except (KeyError, ValueError):
+        return None
+
+
+def _cut(msgs: list[Message], steps_channel: int | None, meta: list[Metadata], until: int) -> list[Message]:
+    """The messages up to step ``until``: a step block only if it ends there or before, any other
+    message only if it was logged at that step's time or before."""
+    from pipeline.logs.pb import StepBlockMsg
+
+    limit = _time_of(meta, until)
+    if limit is None:
+        return msgs
+    kept = []
+    for m in msgs:
+        if m.channel_id == steps_channel:
+            blk = StepBlockMsg.FromString(m.data)
+            if len(blk.step) and int(blk.step[-1]) > until:
+                continue
+        elif m.log_time > limit:
+            continue
+        kept.append(m)
+    return kept
+
+
+def _readable(path: Path) -> tuple[list[object], str, int] | None:
+    """The records of a truncated MCAP file (``None``: no MCAP header, nothing to keep)."""
     records, compression, lost = _records(path)
     if not records or not isinstance(records[0], Header):
+        return None
+    return records, compression, lost
+
+
+def mcap_last_step(path: Path) -> int | None:
+    """The last step of the step blocks a truncated MCAP file holds whole (``None``: none)."""
+    found = _readable(path)
+    if found is None:
+        return None
+    records = found[0]
+    channels = {r.id: r for r in records if isinstance(r, Channel)}
+    steps_ch = next((c.id for c in channels.values() if c.topic == "/steps"), None)
+    return _last_step([r for r in records if isinstance(r, Message)], steps_ch)
+
+
+def repair_mcap(path: Path, until: int | None = None) -> Repaired:
+    """Rewrite a truncated MCAP file with a summary and a ``cut short`` status.
+
+    ``until``: keep nothing after this step (the step the drive's ``.rrd`` ends at, so that both
+    files of a drive end at the same step).
+    """
+    if mcap_complete(path):
+        return Repaired(path, "complete", None, "has its summary")
+    found = _readable(path)
+    if found is None:
         return _set_aside(path, "no MCAP header" if path.stat().st_size else "0 bytes")
+    records, compression, lost = found
     schemas = {r.id: r for r in records if isinstance(r, Schema)}
     channels = {r.id: r for r in records if isinstance(r, Channel)}
     msgs = [r for r in records if isinstance(r, Message) and r.channel_id in channels]
     meta = [r for r in records if isinstance(r, Metadata)]
     steps_ch = next((c.id for c in channels.values() if c.topic == "/steps"), None)
+    read_to = _last_step(msgs, steps_ch)
+    if until is not None and read_to is not None and until < read_to:
+        msgs = _cut(msgs, steps_ch, meta, until)
     last = _last_step(msgs, steps_ch)
     codec = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}.get(compression, CompressionType.NONE)
     tmp = path.with_name(path.name + ".repair")
     header = records[0]
+    assert isinstance(header, Header)
     with tmp.open("wb") as f:
         w = Writer(f, compression=codec)
         w.start(profile=header.profile, library=header.library)
@@ -142,7 +201,9 @@ def repair_mcap(path: Path) -> Repaired:
                                   "repaired_by": "python -m pipeline.logs repair"})
         w.finish()  # type: ignore[no-untyped-call]
     tmp.replace(path)
-    return Repaired(path, "repaired", last, f"{len(msgs)} messages kept, {lost} bytes of the cut record dropped")
+    cut = f", cut from step {read_to} to end with the drive's .rrd" if last != read_to else ""
+    return Repaired(path, "repaired", last, f"{len(msgs)} messages kept, {lost} bytes of the cut record "
+                                            f"dropped{cut}")
 
 
 def rerun_cli() -> str:
@@ -160,8 +221,14 @@ def rrd_complete(path: Path) -> bool:
     return res.returncode == 0
 
 
-def _rrd_contents(path: Path) -> tuple[str, str, int | None, str]:
-    """Application id, recording id, last logged step and the ``/run`` text of a recording."""
+#: The Rerun sink logs each block's path segment under this entity last: the last one a file
+#: holds marks the end of its last whole block.
+BLOCK_END = "/world/view/estimate/path/"
+
+
+def _rrd_contents(path: Path) -> tuple[str, str, int | None, int | None, str]:
+    """Application id, recording id, the last step of its last whole block, the last step of any
+    row and the ``/run`` text of a recording."""
     from rerun.chunk import RrdReader
 
     with warnings.catch_warnings():
@@ -172,6 +239,7 @@ def _rrd_contents(path: Path) -> tuple[str, str, int | None, str]:
             raise RuntimeError(f"{path} holds no recording")
         entry = entries[0]
         last: int | None = None
+        block_end: int | None = None
         text = ""
         for chunk in reader.stream(store=entry):
             batch = chunk.to_record_batch()
@@ -179,47 +247,123 @@ def _rrd_contents(path: Path) -> tuple[str, str, int | None, str]:
                 col = [v for v in batch.column("step").to_pylist() if v is not None]
                 if col:
                     last = max(last or 0, int(max(col)))
+                    if str(chunk.entity_path).startswith(BLOCK_END):
+                        block_end = max(block_end or 0, int(max(col)))
             if str(chunk.entity_path) == "/run":
                 names = [n for n in batch.schema.names if n.endswith(":text")]
                 if names:
                     text = str(batch.column(names[0]).to_pylist()[-1][0])
-    return entry.application_id, entry.recording_id, last, text
+    return entry.application_id, entry.recording_id, last if block_end is None else block_end, last, text
 
 
-def repair_rrd(path: Path) -> Repaired:
-    """Complete a truncated ``.rrd`` and mark it ``cut short``."""
+def _cut_rrd(path: Path, until: int, tmp_dir: Path) -> list[Path]:
+    """``path`` cut after step ``until``, as two files to merge: its layout (blueprint) and its
+    recording with every row after ``until`` dropped."""
+    import pyarrow.compute as pc
+    import rerun as rr
+    from rerun.chunk import Chunk, RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "RRD file has no footer": expected here
+        reader = RrdReader(str(path))
+        entry = reader.recordings()[0]
+        chunks, entities = [], set()
+        for chunk in reader.stream(store=entry):
+            entities.add(str(chunk.entity_path))
+            batch = chunk.to_record_batch()
+            if "step" in batch.schema.names and batch.num_rows:
+                keep = pc.fill_null(pc.less_equal(batch.column("step"), until), True)
+                if not pc.all(keep).as_py():
+                    chunks += list(Chunk.from_record_batch(batch.filter(keep))) if pc.any(keep).as_py() else []
+                    continue
+            chunks.append(chunk)
+    layout, recording = tmp_dir / "layout.rrd", tmp_dir / "recording.rrd"
+    res = subprocess.run([rerun_cli(), "rrd", "filter", *(f"--drop-entity={e}" for e in sorted(entities)),
+                          str(path), "-o", str(layout)], capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        raise StageError(f"logs repair: could not cut {path}: rerun rrd filter said "
+                         f"{((res.stderr or res.stdout).strip().splitlines() or ['no output'])[-1]}")
+    with rr.RecordingStream(entry.application_id, recording_id=entry.recording_id) as rec:
+        rec.save(recording)
+        rec.send_chunks(chunks)
+    return [layout, recording]
+
+
+def _salvage_rrd(path: Path, tmp_dir: Path) -> Path:
+    """A readable copy of a ``.rrd`` whose last frame was cut half-way (``rerun rrd filter
+    --continue-on-error`` keeps every whole frame); ``path`` itself when it reads as it is."""
+    try:
+        _rrd_contents(path)
+        return path
+    except RuntimeError:
+        salvaged = tmp_dir / "salvaged.rrd"
+        subprocess.run([rerun_cli(), "rrd", "filter", "--continue-on-error", str(path), "-o", str(salvaged)],
+                       capture_output=True, text=True, check=False)
+        return salvaged if salvaged.is_file() and salvaged.stat().st_size else path
+
+
+def rrd_last_step(path: Path) -> int | None:
+    """The last step a truncated ``.rrd`` holds (``None``: none, or no recording can be read)."""
+    if not path.stat().st_size:
+        return None
+    with tempfile.TemporaryDirectory(dir=path.parent) as tmp_dir:
+        try:
+            return _rrd_contents(_salvage_rrd(path, Path(tmp_dir)))[2]
+        except RuntimeError:
+            return None
+
+
+def repair_rrd(path: Path, until: int | None = None) -> Repaired:
+    """Complete a truncated ``.rrd`` and mark it ``cut short``.
+
+    ``until``: keep nothing after this step (the step the drive's ``.mcap`` ends at).
+    """
     if not path.stat().st_size:
         return _set_aside(path, "0 bytes")
     if rrd_complete(path):
         return Repaired(path, "complete", None, "passes rerun rrd verify")
+    with tempfile.TemporaryDirectory(dir=path.parent) as tmp_dir:
+        source = _salvage_rrd(path, Path(tmp_dir))
+        try:
+            app, rec_id, read_to, any_row, text = _rrd_contents(source)
+        except RuntimeError as exc:  # rerun's reader: "file too small to be an RRD", a bad first frame
+            reason = f"no recording can be read ({exc})"
+        else:
+            last = until if until is not None and read_to is not None and until < read_to else read_to
+            parts = [source] if last == any_row else _cut_rrd(source, last or 0, Path(tmp_dir))
+            status = _status_rrd(app, rec_id, last or 0, text, Path(tmp_dir))
+            merged = Path(tmp_dir) / "merged.rrd"
+            res = subprocess.run([rerun_cli(), "rrd", "merge", *map(str, parts), str(status), "-o", str(merged)],
+                                 capture_output=True, text=True, check=False)
+            if res.returncode != 0 or not rrd_complete(merged):
+                tail = (res.stderr or res.stdout).strip().splitlines()[-1:] or ["no output"]
+                raise StageError(f"logs repair: could not complete {path}: rerun rrd merge said {tail[0]}")
+            merged.replace(path)
+            cut = f", cut from step {read_to} to end with the drive's .mcap" if last != read_to else (
+                f", the part of the block after step {last} dropped" if last != any_row else "")
+            salvaged = ", its cut last frame dropped" if source != path else ""
+            return Repaired(path, "repaired", last,
+                            f"merged with a '{CUT_SHORT}' status, recording {rec_id}{salvaged}{cut}")
+    return _set_aside(path, reason)
+
+
+def _status_rrd(app: str, rec_id: str, step: int, text: str, tmp_dir: Path) -> Path:
+    """A small recording of the same id that sets ``/run`` to ``cut short`` and logs the cut."""
     import rerun as rr
 
-    try:
-        app, rec_id, last, text = _rrd_contents(path)
-    except RuntimeError as exc:  # rerun's reader: "file too small to be an RRD", a bad first frame
-        return _set_aside(path, f"no recording can be read ({exc})")
-    step = last or 0
-    with tempfile.TemporaryDirectory(dir=path.parent) as tmp_dir:
-        status = Path(tmp_dir) / "status.rrd"
-        with rr.RecordingStream(app, recording_id=rec_id) as rec:
-            rec.save(status)
-            rec.set_log_time_enabled(False)
-            note = f"run {CUT_SHORT}: the file ends at step {step} (repaired by python -m pipeline.logs repair)"
-            body = text.replace("**status**: running", f"**status**: {CUT_SHORT}") if text else f"# MCAN run\n\n{note}"
-            if "**status**: " + CUT_SHORT not in body:
-                body += f"\n\n- **status**: {CUT_SHORT}"
-            body += f"\n- **steps_in_file**: {step}"
-            rec.log("/run", rr.TextDocument(body, media_type=rr.MediaType.MARKDOWN), static=True)
-            rec.set_time("step", sequence=step)
-            rec.log("/events", rr.TextLog(note, level="ERROR"))
-        merged = Path(tmp_dir) / "merged.rrd"
-        res = subprocess.run([rerun_cli(), "rrd", "merge", str(path), str(status), "-o", str(merged)],
-                             capture_output=True, text=True, check=False)
-        if res.returncode != 0 or not rrd_complete(merged):
-            tail = (res.stderr or res.stdout).strip().splitlines()[-1:] or ["no output"]
-            raise StageError(f"logs repair: could not complete {path}: rerun rrd merge said {tail[0]}")
-        merged.replace(path)
-    return Repaired(path, "repaired", last, f"merged with a '{CUT_SHORT}' status, recording {rec_id}")
+    status = tmp_dir / "status.rrd"
+    with rr.RecordingStream(app, recording_id=rec_id) as rec:
+        rec.save(status)
+        rec.set_log_time_enabled(False)
+        note = f"run {CUT_SHORT}: the file ends at step {step} (repaired by python -m pipeline.logs repair)"
+        body = text.replace("**status**: running", f"**status**: {CUT_SHORT}") if text else f"# MCAN run\n\n{note}"
+        if "**status**: " + CUT_SHORT not in body:
+            body += f"\n\n- **status**: {CUT_SHORT}"
+        body += f"\n- **steps_in_file**: {step}"
+        rec.log("/run", rr.TextDocument(body, media_type=rr.MediaType.MARKDOWN), static=True)
+        rec.set_time("step", sequence=step)
+        rec.log("/events", rr.TextLog(note, level="ERROR"))
+    return status
 
 
 def _set_aside(path: Path, why: str) -> Repaired:
@@ -266,6 +410,21 @@ def repair_run(folder: Path) -> list[Repaired]:
     if not folder.is_dir():
         raise StageError(f"logs repair: {folder} is not a folder")
     killed = _killed_runs(folder)  # before touching a file: a run that still runs is refused
-    done = [repair_mcap(path) for path in sorted(folder.rglob("*.mcap"))]
-    done += [repair_rrd(path) for path in sorted(folder.rglob("*.rrd"))]
+    ends = _common_ends(folder)
+    done = [repair_mcap(path, ends.get(path.parent)) for path in sorted(folder.rglob("*.mcap"))]
+    done += [repair_rrd(path, ends.get(path.parent)) for path in sorted(folder.rglob("*.rrd"))]
     return done + [_close_status(run, status) for run, status in killed]
+
+
+def _common_ends(folder: Path) -> dict[Path, int]:
+    """Per drive folder whose ``.mcap`` and ``.rrd`` both need a repair: the last step both hold
+    (each is cut there, so the two files of a drive end at the same step)."""
+    ends = {}
+    for mcap in sorted(folder.rglob("*.mcap")):
+        rrd = mcap.with_suffix(".rrd")
+        if not rrd.is_file() or mcap_complete(mcap) or rrd_complete(rrd):
+            continue
+        a, b = mcap_last_step(mcap), rrd_last_step(rrd)
+        if a is not None and b is not None:
+            ends[mcap.parent] = min(a, b)
+    return ends
