@@ -93,6 +93,10 @@ FLIP = [1.0, -1.0, 1.0]
 _COLORMAP: Literal["viridis"] = "viridis"
 #: A block is flushed to the file when this much wall time has passed since the last flush.
 FLUSH_EVERY_S = 0.2
+#: A flush that takes longer than this (s) raises instead of waiting: Rerun's file writer waits
+#: forever once its thread has died (a full disk), which would hang the worker.
+FLUSH_TIMEOUT_S = 30.0
+_STUCK: list[rr.RecordingStream] = []  # streams whose file could not be flushed, kept undropped
 #: The series of ``/series`` (one scalar each per step; NaN where undefined, e.g. v at step 0).
 SERIES = ("error_m", "heading_deg", "true_heading_deg", "heading_error_deg", "scale_index", "v", "w")
 _SERIES_COLORS = ([230, 230, 230], COLORS["estimate"], COLORS["truth"], COLORS["heading_error"], [200, 200, 200],
@@ -341,7 +345,10 @@ class RerunSink:
                                   np.where(moved, b.scale_index, np.nan), b.v, b.w))
         self._put("/series", idx, rc.column(_D["scalars"], rc.scalars(values), np.full(len(b), len(SERIES))))
         self._events(b)
-        # the estimated path, one segment per block (shown from the block's last step on)
+        if b.snapshots:
+            self._snapshots(b.snapshots)
+        # the estimated path, one segment per block (shown from the block's last step on); queued
+        # last, so a file that holds it holds the whole block (the step a repair cuts at)
         k = meta.settings.snapshot_every
         seg = np.column_stack((b.est_x, b.est_y))[(b.steps % k == 0) | (b.steps == b.steps[-1])]
         seg = np.vstack((*self._path[-1:], seg)).astype(np.float32)
@@ -350,14 +357,12 @@ class RerunSink:
         self._put(f"/world/view/estimate/path/{self._segments}", self._idx(np.array([last], np.int64)),
                   rc.column(_D["strips"], rc.strips([seg])), *_PATH_STYLE)
         self._segments += 1
-        if b.snapshots:
-            self._snapshots(b.snapshots)
         rec.send_chunks(self._chunks)  # one call per block: cheaper than one per entity
         self._chunks = []
         self._last_step = last
         now = time.perf_counter()
         if now - self._flushed >= FLUSH_EVERY_S:  # on disk at most about this far behind
-            rec.flush()
+            rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
             self._flushed = now
 
     def _events(self, b: StepBlock) -> None:
@@ -417,5 +422,9 @@ class RerunSink:
             rec.log("/run", rr.TextDocument(run_document(meta, status), media_type=rr.MediaType.MARKDOWN),
                     static=True)
         finally:
-            rec.flush()
+            try:
+                rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            except BaseException:
+                _STUCK.append(rec)  # a writer that cannot write: disconnect() would wait for it forever
+                raise
             rec.disconnect()
