@@ -35,6 +35,9 @@ hydra:
     # starts (a bad override then ends as one line: pipeline/overrides.py)
     stderr:
       _target_: pipeline.run.StderrRelease
+    # the run or sweep folder can be written (a read-only or full disk is one line, exit 2)
+    outputs:
+      _target_: pipeline.run.OutputsWritable
     # a sweep through the Ray launcher: its cluster answers before any job is launched
     launcher:
       _target_: pipeline.compute.LauncherReachable

@@ -304,7 +304,7 @@ def _map_local(n: int, fn: Callable[[C, T], R], context: C, tasks: list[T], orde
             raise KeyboardInterrupt("stopped at once; the files being written are left for "
                                     "`python -m pipeline.logs repair`") from None
     if stop.signals or error is not None:
-        ex.shutdown(wait=True)  # its workers keep the stop mark: the next map starts new ones
+        _shut_down(ex)  # its workers keep the stop mark: the next map starts new ones
     if stop.signals:
         stop.deliver()
     if error is not None:
@@ -350,6 +350,23 @@ def _signal_workers(ex: Any, signum: int) -> None:
     for pid in list(getattr(ex, "_processes", {})):
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signum)
+
+
+def _shut_down(ex: Any, grace_s: float = 10.0) -> None:
+    """Shut the executor down; a worker that has not exited ``grace_s`` later is killed (a library's
+    exit hook can wait forever for a writer that died, e.g. on a full disk)."""
+    import psutil
+
+    procs = []
+    for pid in list(getattr(ex, "_processes", {})):
+        with contextlib.suppress(psutil.NoSuchProcess):
+            procs.append(psutil.Process(pid))
+    ex.shutdown(wait=False)
+    _, alive = psutil.wait_procs(procs, timeout=grace_s)
+    for proc in alive:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            proc.kill()
+    psutil.wait_procs(alive, timeout=grace_s)
 
 
 def _kill_workers(ex: Any) -> None:

@@ -9,6 +9,7 @@ The network parameter file is the ``network`` config group's format (``conf/netw
 
 from __future__ import annotations
 
+import errno
 import os
 import uuid
 from collections.abc import Sequence
@@ -19,7 +20,12 @@ import numpy as np
 from mcan.errors import ConfigError
 from mcan.params import NetworkParams
 
-__all__ = ["load_network_yaml", "network_yaml_text", "write_network_yaml", "write_text_atomic"]
+__all__ = ["OUTPUT_ERRNOS", "load_network_yaml", "network_yaml_text", "output_error", "write_in_place",
+           "write_network_yaml", "write_text_atomic"]
+
+#: ``OSError`` numbers that mean the outputs cannot be written there (full disk, quota,
+#: read-only file system, no permission, file too large): the user's to fix, not a bug.
+OUTPUT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG})
 
 _KEY_ORDER = ("activation_radius", "excitation_radius", "gamma", "phi", "iterations")
 
@@ -42,6 +48,37 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     finally:
         tmp.unlink(missing_ok=True)
     return path
+
+
+def write_in_place(path: Path, text: str) -> bool:
+    """Overwrite a small existing file in the disk space it already has (a full disk has no room
+    for a temporary sibling); ``False`` when the text would need more room than the file holds,
+    in which case the file is left as it was."""
+    data = text.encode("utf-8")
+    try:
+        held = path.stat().st_blocks * 512
+    except OSError:
+        return False
+    if len(data) > held:
+        return False
+    with path.open("r+b") as fh:
+        fh.write(data)
+        fh.truncate(len(data))
+        fh.flush()
+        os.fsync(fh.fileno())
+    return True
+
+
+def output_error(exc: BaseException) -> OSError | None:
+    """The ``OSError`` of :data:`OUTPUT_ERRNOS` behind ``exc`` (itself, or what caused it), if any."""
+    seen: set[int] = set()
+    cur: BaseException | None = exc
+    while cur is not None and id(cur) not in seen:
+        seen.add(id(cur))
+        if isinstance(cur, OSError) and cur.errno in OUTPUT_ERRNOS:
+            return cur
+        cur = cur.__cause__ or cur.__context__
+    return None
 
 
 def _fmt(v: int | float) -> str:

@@ -9,6 +9,7 @@ sweepers.
 
 from __future__ import annotations
 
+import errno
 import io
 import logging
 import math
@@ -39,6 +40,7 @@ from pipeline.common import (
     write_text_atomic,
 )
 from pipeline.compute import check_launcher
+from pipeline.files import OUTPUT_ERRNOS, output_error
 from pipeline.logfile import to_log_file
 from pipeline.overrides import check_overrides
 from pipeline.resume import resume_args
@@ -130,6 +132,29 @@ def _check_objective(res: dict[str, Any]) -> None:
                     f"({failed} of {len(rows)} drives failed; see estimates/index.csv)")
 
 
+def output_error_text(exc: OSError) -> str:
+    """One line for an output that cannot be written: the file, the reason, what to do."""
+    where = exc.filename or "the run folder"
+    return (f"cannot write {where}: {exc.strerror or exc} (errno {errno.errorcode.get(exc.errno or 0, exc.errno)}); "
+            "free space or choose a writable folder (hydra.run.dir=... or hydra.sweep.dir=...)")
+
+
+def _disk_full(folder: Path, probe_bytes: int = 1 << 16) -> OSError | None:
+    """After a failure whose error names no errno (a writer thread of a library that gave up):
+    ``ENOSPC`` when ``folder`` has no room for ``probe_bytes`` more, else ``None``."""
+    probe = folder / f".space_probe_{os.getpid()}"
+    try:
+        with probe.open("wb") as fh:
+            fh.write(b"\0" * probe_bytes)
+            fh.flush()
+            os.fsync(fh.fileno())
+    except OSError as exc:
+        return OSError(exc.errno, exc.strerror, str(folder)) if exc.errno in (errno.ENOSPC, errno.EDQUOT) else None
+    finally:
+        probe.unlink(missing_ok=True)
+    return None
+
+
 def _log_to_file(line: str, exc: BaseException | None = None) -> None:
     """Append ``line`` (and a traceback for ``exc``) to the run's log file only, not the console."""
     to_log_file("pipeline", logging.ERROR, "%s", line, exc=exc)
@@ -150,12 +175,17 @@ def _failed(exc: BaseException, record: RunRecord, multirun: bool, close: Callab
         _log_to_file(record.error_line)
         print(f"{record.error_line}\nrun folder: {record.run_dir}", file=sys.stderr)
         raise SystemExit(143 if isinstance(exc, Terminated) else 130) from None
+    disk = output_error(exc) or _disk_full(record.run_dir)
+    if disk is not None:  # a full disk, a read-only folder: the user's to fix
+        exc = StageError(output_error_text(disk))
     record.finish("failed", exc)
     close()
     user_error = isinstance(exc, USER_ERRORS)
     _log_to_file(record.error_line, None if user_error else exc)
     if user_error and not os.environ.get("HYDRA_FULL_ERROR"):
-        print(f"error: {exc}\nrun folder: {record.run_dir} (status.json: failed)", file=sys.stderr)
+        kept = "status.json: failed" if record.write_error is None else \
+            f"status.json could not be written: {record.write_error.strerror}"
+        print(f"error: {exc}\nrun folder: {record.run_dir} ({kept})", file=sys.stderr)
         if multirun:
             return None
         raise SystemExit(2) from None
@@ -178,8 +208,16 @@ def main(cfg: DictConfig) -> float | None:
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
     multirun = hc.mode == RunMode.MULTIRUN
-    record = RunRecord.start(run_dir, overrides=list(hc.overrides.task), extra={
-        "experiment_name": cfg.get("experiment_name"), "job": hc.job.num if multirun else None})
+    try:
+        record = RunRecord.start(run_dir, overrides=list(hc.overrides.task), extra={
+            "experiment_name": cfg.get("experiment_name"), "job": hc.job.num if multirun else None})
+    except OSError as exc:
+        if output_error(exc) is None:
+            raise
+        print(f"error: {output_error_text(exc)}", file=sys.stderr)
+        if multirun:
+            return None
+        raise SystemExit(2) from None
     tracking = mlflow_store.start(cfg, run_dir, record)  # the MLflow run (tracking=off: inert)
     try:
         res = run(cfg, run_dir)
@@ -223,6 +261,7 @@ def cli(argv: list[str] | None = None) -> None:
     sys.argv = [sys.argv[0], *args]
     multirun = any(a in ("-m", "--multirun") for a in args)
     signal.signal(signal.SIGTERM, _on_sigterm)
+    logging.raiseExceptions = False  # a log line that cannot be written (full disk) prints no traceback
     _hold_stderr()
     try:
         main()
@@ -272,6 +311,28 @@ def release_stderr(*, drop: bool = False) -> str:
     return text
 
 
+class OutputsWritable(Callback):
+    """Hydra callback: the run (or sweep) folder can be made before Hydra makes it, else one
+    line and exit code 2 (Hydra itself would print a traceback for a read-only or full disk)."""
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        self._make(config.hydra.run.dir)
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        self._make(config.hydra.sweep.dir)
+
+    @staticmethod
+    def _make(folder: str) -> None:
+        try:
+            Path(folder).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            if exc.errno not in OUTPUT_ERRNOS:
+                raise
+            release_stderr()
+            print(f"error: {output_error_text(exc)}", file=sys.stderr)
+            raise SystemExit(2) from None
+
+
 class StderrRelease(Callback):
     """Hydra callback: stderr is given back once the configuration is composed, when the run or the
     first job in this process starts (a job composes its own configuration first). A sweep whose
@@ -308,12 +369,13 @@ def _sweep_exit(exc: SystemExit | None) -> None:
     first (Optuna raises once no trial completed), it is written here from the job records.
     """
     from pipeline.schema import CLAIMED
-    from pipeline.sweep import LAST_SUMMARY, summarize_sweep
+    from pipeline.sweep import LAST_SUMMARY, SWEEP_DIR, summarize_sweep
 
     frame = LAST_SUMMARY.get("frame")
-    if frame is None and CLAIMED and Path(CLAIMED[0]).is_dir():
-        frame = summarize_sweep(CLAIMED[0])
-        print(f"sweep summary: {len(frame)} jobs -> {Path(CLAIMED[0]) / 'summary.csv'}", file=sys.stderr)
+    folder = SWEEP_DIR[0] if SWEEP_DIR else Path(CLAIMED[0]) if CLAIMED else None
+    if frame is None and folder is not None and folder.is_dir():
+        frame = summarize_sweep(folder)
+        print(f"sweep summary: {len(frame)} jobs -> {folder / 'summary.csv'}", file=sys.stderr)
     if exc is not None and exc.code in (130, 143):
         raise exc
     if frame is not None and len(frame) and not (frame.status == "ok").any():

@@ -18,6 +18,7 @@ A folder whose ``status.json`` still says ``running`` after its process is gone 
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shlex
@@ -31,7 +32,7 @@ from typing import Any
 
 import psutil
 
-from pipeline.files import write_text_atomic
+from pipeline.files import write_in_place, write_text_atomic
 from pipeline.provenance import git_info, package_versions
 
 __all__ = ["STATUS", "RunRecord", "command_line", "process_alive", "read_status", "this_process"]
@@ -89,6 +90,7 @@ class RunRecord:
         self.run_dir = run_dir
         self.data = data
         self._t0 = time.monotonic()
+        self.write_error: OSError | None = None  # the last write of the record failed with this
 
     @classmethod
     def start(cls, run_dir: str | os.PathLike[str], *, overrides: Sequence[str] = (),
@@ -110,6 +112,8 @@ class RunRecord:
             data["attempts"] = attempts
         rec = cls(run_dir, data)
         rec._write()
+        if rec.write_error is not None:  # no record, no run: the folder cannot be written
+            raise rec.write_error
         return rec
 
     def finish(self, status: str, error: BaseException | None = None, **extra: Any) -> None:
@@ -126,4 +130,19 @@ class RunRecord:
         return f"{self.data['status']}: {err['type']}: {err['message']}" if err else ""
 
     def _write(self) -> None:
-        write_text_atomic(self.run_dir / STATUS, json.dumps(self.data, indent=2, default=str) + "\n")
+        """Write the record atomically; on a full disk, over the old record in the room it has.
+
+        A record that cannot be written at all is kept in :attr:`write_error` (and the old
+        file is left whole), so that the caller can say so; it never raises for it.
+        """
+        text = json.dumps(self.data, indent=2, default=str) + "\n"
+        path = self.run_dir / STATUS
+        try:
+            write_text_atomic(path, text)
+            self.write_error = None
+        except OSError as exc:
+            try:
+                kept = exc.errno in (errno.ENOSPC, errno.EDQUOT) and write_in_place(path, text)
+            except OSError:
+                kept = False
+            self.write_error = None if kept else exc

@@ -6,6 +6,7 @@ signals); the bad-value list runs in-process to stay quick.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -13,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pandas as pd
@@ -317,3 +319,96 @@ def test_a_bad_override_is_one_line_naming_the_nearest_valid_key(args: list[str]
         assert len(lines) == 2 and status_of(tmp_path / "r")["status"] == "failed"
     else:  # refused while composing: no job started (a given sweep folder holds only Hydra's multirun.yaml)
         assert len(lines) == 1 and not (tmp_path / "r").exists() and not list(tmp_path.rglob("status.json"))
+
+
+@contextlib.contextmanager
+def _tmpfs(where: Path, *options: str) -> Iterator[Path]:
+    """A small tmpfs mounted at ``where`` (root only; the test skips where mounting is refused)."""
+    where.mkdir(parents=True)
+    mount = subprocess.run(["mount", "-t", "tmpfs", "-o", ",".join(options), "tmpfs", str(where)],
+                           capture_output=True, text=True, check=False)
+    if mount.returncode != 0:
+        pytest.skip(f"needs a tmpfs mount (root): {mount.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", str(where)], check=False)
+
+
+def test_a_full_disk_is_one_line_exit_2_and_the_record_says_failed(tmp_path: Path) -> None:
+    with _tmpfs(tmp_path / "small", "size=2M") as disk:
+        run_dir = disk / "run"
+        res = pipeline("data.n_drives=3", "data.length_km=10", "progress=false", "tracking=off", "data.plot_map=false",
+                       f"hydra.run.dir={run_dir}")
+        assert res.returncode == 2, res.stderr[-3000:]
+        lines = res.stderr.strip().splitlines()
+        assert lines[-2].startswith(f"error: cannot write {run_dir}") and "No space left on device" in lines[-2]
+        assert lines[-1] == f"run folder: {run_dir} (status.json: failed)"
+        assert "Traceback" not in res.stderr
+        st = status_of(run_dir)  # rewritten in the room the old record had
+        assert st["status"] == "failed" and st["ended"] and "No space left" in st["error"]["message"]
+
+
+def test_a_read_only_output_folder_is_one_line_exit_2(tmp_path: Path) -> None:
+    with _tmpfs(tmp_path / "ro", "ro", "size=1M") as ro:
+        for args in (["tracking=off", f"hydra.run.dir={ro / 'run'}"],
+                     ["--multirun", "tracking=off", "seed=0,1", f"hydra.sweep.dir={ro / 'sweep'}"]):
+            res = pipeline(*args)
+            assert res.returncode == 2, res.stderr[-3000:]
+            (line,) = res.stderr.strip().splitlines()
+            assert line.startswith(f"error: cannot write {ro}/") and "Read-only file system" in line, line
+
+
+def _ctrl_c_once_a_job_is_done(args: list[str], sweep: Path) -> tuple[int, str]:
+    """Start a sweep, press Ctrl-C (SIGINT to its process group) once one job has finished ok
+    while another runs; returns the exit code and stderr."""
+    proc = subprocess.Popen([*PIPELINE, "--multirun", *args, f"hydra.sweep.dir={sweep}"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 400
+        while time.monotonic() < deadline and proc.poll() is None:
+            states = [json.loads(p.read_text()).get("status") for p in sweep.glob("*/status.json")]
+            if "ok" in states and "running" in states:
+                break
+            time.sleep(0.1)
+        assert proc.poll() is None, "the sweep ended before it could be interrupted"
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    return proc.returncode, err
+
+
+def test_ctrl_c_of_a_grid_sweep_writes_the_summary_of_every_job(tmp_path: Path) -> None:
+    sweep = tmp_path / "sweep"
+    code, err = _ctrl_c_once_a_job_is_done([*TINY, "data.length_km=6", "seed=0,1,2"], sweep)
+    assert code == 130, err[-3000:]
+    summary = pd.read_csv(sweep / "summary.csv").sort_values("job")
+    assert "ok" in summary.status.tolist() and "interrupted" in summary.status.tolist(), summary.to_string()
+    for row in summary.itertuples():  # the summary says what each job's own record says
+        assert row.status == status_of(sweep / str(row.job))["status"]
+
+
+def test_ctrl_c_of_an_optuna_sweep_settles_every_trial_from_its_job(tmp_path: Path) -> None:
+    import optuna
+
+    storage = f"sqlite:///{tmp_path / 'optuna.db'}"
+    tiny = [o for o in TINY if not o.startswith("model.trackers.single")]
+    sweep = tmp_path / "sweep"
+    code, _ = _ctrl_c_once_a_job_is_done(["experiment=optuna_sweep", *tiny, "hydra.sweeper.n_trials=4",
+                                          "hydra.sweeper.n_jobs=2", "hydra.sweeper.study_name=ctrl_c",
+                                          "data.length_km=interval(0.6, 8)", f"hydra.sweeper.storage={storage}"],
+                                         sweep)
+    assert code == 130
+    study = optuna.load_study(study_name="ctrl_c", storage=storage)
+    summary = pd.read_csv(sweep / "summary.csv")
+    assert "ok" in summary.status.tolist()
+    by_job = dict(zip(summary.job, summary.status, strict=True))
+    assert not [t for t in study.trials if t.state == optuna.trial.TrialState.RUNNING]  # none left running
+    for t in study.trials[: len(by_job)]:  # trial k ran as job k: Optuna and the summary agree
+        ok = by_job[t.number] == "ok"
+        assert (t.state == optuna.trial.TrialState.COMPLETE) == ok, (t.number, t.state, by_job)
+        if ok:
+            assert t.value == pytest.approx(status_of(sweep / str(t.number))["objective"])
