@@ -74,8 +74,16 @@ def summarize_sweep(sweep_dir: str | Path) -> pd.DataFrame:
 LAST_SUMMARY: dict[str, pd.DataFrame] = {}
 
 
+#: The folder of the sweep this process started (set when the multirun starts), for a summary
+#: written after the sweep stopped early (Ctrl-C, a sweeper that gave up).
+SWEEP_DIR: list[Path] = []
+
+
 class SweepSummary(Callback):
     """Hydra callback that writes the sweep summary table after a multirun."""
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        SWEEP_DIR[:] = [Path(config.hydra.sweep.dir)]
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         sweep_dir = Path(config.hydra.sweep.dir)
