@@ -292,12 +292,14 @@ def test_empty_bag_and_empty_topic(tmp_path: Path) -> None:
 
 
 def test_unknown_storage(tmp_path: Path) -> None:
-    ros1 = tmp_path / "old.bag"
-    ros1.write_bytes(b"#ROSBAG V2.0\n")
-    cfg = SimpleNamespace(data=data_conf(ros1), stages=["generate"])
-    with pytest.raises(ConfigError, match=r"unknown storage '\.bag'"):
+    other = tmp_path / "old.zip"
+    other.write_bytes(b"PK\x03\x04")
+    cfg = SimpleNamespace(data=data_conf(other), stages=["generate"])
+    with pytest.raises(ConfigError, match=r"unknown storage '\.zip'"):
         check_rosbag(cfg)
-    assert "unknown or unreadable storage" in _reads(ros1)
+    ros1 = tmp_path / "cut.bag"  # a ROS 1 bag with nothing after its version line
+    ros1.write_bytes(b"#ROSBAG V2.0\n")
+    assert "unknown or unreadable storage" in _reads(ros1) or "cannot be read" in _reads(ros1)
     folder = tmp_path / "plain"
     folder.mkdir()
     assert "without metadata.yaml is not a rosbag2 bag" in _reads(folder)
@@ -314,7 +316,7 @@ def test_settings_are_checked_before_any_stage(tmp_path: Path) -> None:
     for override, expected in [("data.odom_from=imu", "data.odom_from='imu'"),
                                ("data.max_gap_s=-1", "data.max_gap_s=-1"),
                                ("data.twist_rule=simpson", "data.twist_rule='simpson'"),
-                               ("data.odom_topic=odom", "data.odom_topic='odom'"),
+                               ("data.odom_topic=odom-raw", "data.odom_topic='odom-raw'"),
                                (f"data.bag={tmp_path / 'nope'}", "no such file or folder")]:
         with pytest.raises(ConfigError, match=re.escape(expected)):
             run(cfg_of("data=rosbag", f"data.bag={bag}", override, "logs=off", "progress=false"), tmp_path / "r")
@@ -331,3 +333,55 @@ def test_a_bad_bag_writes_no_drive(tmp_path: Path) -> None:
     with pytest.raises(DataFormatError, match="duplicate time stamp"):
         run(cfg_of("data=rosbag", f"data.bag={bag}", "data.odom_from=pose", "logs=off", "progress=false"), run_dir)
     assert not list(run_dir.rglob("*.parquet")) and not (run_dir / "data" / "index.csv").exists()
+
+
+R1 = get_typestore(Stores.ROS1_NOETIC)
+
+
+def _ros1(msg: Any, seq: int) -> Any:
+    """A ROS 2 message of this module rebuilt as its ROS 1 twin (headers get a ``seq``)."""
+    cls = R1.types[msg.__msgtype__]
+    fields = {}
+    for name in cls.__dataclass_fields__:
+        if name == "__msgtype__":
+            continue
+        if name == "seq":
+            fields[name] = seq
+            continue
+        value = getattr(msg, name)
+        fields[name] = _ros1(value, seq) if hasattr(value, "__msgtype__") else value
+    return cls(**fields)
+
+
+def write_bag1(path: Path, topics: dict[str, tuple[str, list[Any], np.ndarray]]) -> Path:
+    """A ROS 1 bag (rosbags' rosbag1 writer, as ``rosbag record`` writes it): ``{topic: (msgtype,
+    messages, record times ns)}``; the messages are built as ROS 2 ones and converted."""
+    from rosbags.rosbag1 import Writer as Writer1
+
+    with Writer1(path) as bag:
+        events = []
+        for topic, (msgtype, msgs, log_ns) in topics.items():
+            conn = bag.add_connection(topic, msgtype, typestore=R1)
+            events += [(int(t), conn, msgtype, _ros1(m, k)) for k, (t, m) in enumerate(zip(log_ns, msgs, strict=True))]
+        for t, conn, msgtype, m in sorted(events, key=lambda e: e[0]):
+            bag.write(conn, t, R1.serialize_ros1(m, msgtype))
+    return path
+
+
+@pytest.mark.parametrize("odom_from", ["twist", "pose"])
+def test_a_ros1_bag_with_topics_without_a_slash_is_read_directly(tmp_path: Path, kitti04: Drive,
+                                                                 odom_from: str) -> None:
+    stamps = jittered_stamps(kitti04.n_steps + 1, seed=3, dt=0.02, jitter=0.002)  # 50 Hz wheel odometry
+    bag = write_bag1(tmp_path / "husky.bag", {"odom": (ODOM, odometry_messages(kitti04, stamps), stamps + 1_000_000),
+                                              "groundtruth": (TRUTH, truth_messages(kitti04, stamps), stamps + 2)})
+    conf = data_conf(bag, odom_topic="odom", truth_topic="groundtruth", odom_from=odom_from)
+    check_rosbag(SimpleNamespace(data=conf, stages=["generate"]))  # a .bag and topics as recorded pass the checks
+    sd = read_rosbag_drive(conf)
+    d = sd.drive
+    assert d.n_steps == kitti04.n_steps and d.meta["ground_truth"]
+    np.testing.assert_allclose(d.v, kitti04.v, atol=1e-9)
+    np.testing.assert_allclose(d.w, kitti04.w, atol=1e-9)
+    np.testing.assert_allclose(d.xy, kitti04.xy, atol=1e-9)
+    np.testing.assert_array_equal(sd.extra["stamp_ns"], stamps)
+    with pytest.raises(DataFormatError, match=r"has no topic data\.odom_topic=/odom; its topics: groundtruth"):
+        read_rosbag_drive(data_conf(bag))  # a name must be given as recorded; the listing shows how

@@ -1,4 +1,4 @@
-# Recorded robot odometry from a ROS 2 bag (MCAP or sqlite3 storage; no ROS install needed):
+# Recorded robot odometry from a ROS 1 bag or a ROS 2 bag (MCAP or sqlite3 storage; no ROS install needed):
 #   python -m pipeline data=rosbag data.bag=/path/to/bag data.odom_topic=/odom [data.truth_topic=/ground_truth]
 # Each interval between two odometry messages is one step: v = distance (m), w = heading change
 # (rad) over it, from the twist (linear.x, angular.z integrated by twist_rule) or, with
@@ -8,8 +8,8 @@ defaults:
   - base_data
   - _self_
 sources: [rosbag]
-bag: ???                  # rosbag2 folder (metadata.yaml + .mcap/.db3), or a single .mcap or .db3 file
-odom_topic: /odom         # nav_msgs/msg/Odometry, geometry_msgs/msg/TwistStamped or TwistWithCovarianceStamped
+bag: ???                  # ROS 1 .bag, rosbag2 folder (metadata.yaml + .mcap/.db3), or a single .mcap or .db3 file
+odom_topic: /odom         # as recorded (odom without a slash is fine); nav_msgs/msg/Odometry, geometry_msgs/msg/TwistStamped or TwistWithCovarianceStamped
 odom_from: twist          # twist | pose
 truth_topic: null         # nav_msgs/msg/Odometry, geometry_msgs/msg/PoseStamped or PoseWithCovarianceStamped
 stamps: header            # header (header.stamp) | log (the bag's receive time)

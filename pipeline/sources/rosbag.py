@@ -1,7 +1,10 @@
-"""ROS 2 bags -> drives, with the ``rosbags`` library (pure Python; MCAP and sqlite3 storage; no ROS).
+"""ROS bags -> drives, with the ``rosbags`` library (pure Python; no ROS installation needed).
 
-``data=rosbag``: ``data.bag`` is a rosbag2 folder (``metadata.yaml`` and its ``.mcap`` or
-``.db3`` files) or a single ``.mcap`` / ``.db3`` file. ``data.odom_topic`` gives the odometry:
+``data=rosbag``: ``data.bag`` is a ROS 1 bag (``.bag``), a rosbag2 folder (``metadata.yaml`` and
+its ``.mcap`` or ``.db3`` files) or a single ``.mcap`` / ``.db3`` file; all are read through
+:class:`rosbags.highlevel.AnyReader`, which decodes ROS 1 messages with the definitions the bag
+carries. ``data.odom_topic`` gives the odometry (a topic name as recorded: ``/odom``, or
+``odom`` without the leading slash, as many ROS 1 recordings have it):
 
 * ``data.odom_from=twist`` (default): ``nav_msgs/msg/Odometry`` (``twist.twist``),
   ``geometry_msgs/msg/TwistStamped`` or ``geometry_msgs/msg/TwistWithCovarianceStamped``; the
@@ -14,8 +17,8 @@
 ``data.truth_topic`` (optional; any of the pose types) is the ground truth, interpolated at the
 odometry stamps (:mod:`pipeline.sources.stamped`). Stamps are ``header.stamp``
 (``data.stamps=header``) or the time the bag recorded each message (``data.stamps=log``).
-Message definitions come from the ROS 2 Humble type store; the types read here have the same
-definition in every ROS 2 release.
+ROS 2 message definitions come from the bag where it stores them, else from the ROS 2 Humble
+type store; the types read here have the same definition in every ROS 2 release.
 
 Every problem is a :class:`~mcan.errors.DataFormatError` (or :class:`~mcan.errors.ConfigError`
 from :func:`check_rosbag`) naming the bag, the topic and where: a missing topic lists the bag's
@@ -25,6 +28,7 @@ Reading happens before anything is written.
 
 from __future__ import annotations
 
+import re
 import sqlite3
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -51,23 +55,27 @@ POSE_TYPES: dict[str, Callable[[Any], Any]] = {
     "geometry_msgs/msg/PoseStamped": lambda m: m.pose,
     "geometry_msgs/msg/PoseWithCovarianceStamped": lambda m: m.pose.pose,
 }
-_STORAGE_HINT = "a rosbag2 folder with metadata.yaml (storage mcap or sqlite3), a .mcap file or a .db3 file"
+_STORAGE_HINT = ("a ROS 1 .bag file, a rosbag2 folder with metadata.yaml (storage mcap or sqlite3), a .mcap file "
+                 "or a .db3 file")
+_SUFFIXES = (".bag", ".mcap", ".db3")
+#: A ROS topic name: slash-separated names of letters, digits and underscores (leading slash optional).
+_TOPIC = re.compile(r"/?[A-Za-z_~][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
 
 
 @contextmanager
 def _open(bag: Path) -> Iterator[Any]:
-    """An open :class:`rosbags.rosbag2.Reader`; storage problems become one plain error."""
-    from rosbags.rosbag2 import Reader
-    from rosbags.rosbag2.errors import ReaderError
+    """An open :class:`rosbags.highlevel.AnyReader`; storage problems become one plain error."""
+    from rosbags.highlevel import AnyReader, AnyReaderError
+    from rosbags.typesys import Stores, get_typestore
 
     if not bag.exists():
         raise DataFormatError(f"bag {bag} does not exist")
     if bag.is_dir() and not (bag / "metadata.yaml").is_file():
         raise DataFormatError(f"bag {bag}: a folder without metadata.yaml is not a rosbag2 bag; give {_STORAGE_HINT}")
     try:
-        reader = Reader(bag)
+        reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
-    except ReaderError as exc:
+    except AnyReaderError as exc:
         raise DataFormatError(f"bag {bag}: unknown or unreadable storage ({exc}); give {_STORAGE_HINT}") from exc
     except (sqlite3.DatabaseError, OSError, ValueError, KeyError) as exc:
         raise DataFormatError(f"bag {bag}: cannot be read ({type(exc).__name__}: {exc})") from exc
@@ -95,7 +103,7 @@ def _check_topic(bag: Path, topics: dict[str, tuple[str, int]], topic: str, key:
     if not topics or sum(n for _, n in topics.values()) == 0:
         raise DataFormatError(f"bag {bag} is empty: no messages on any topic ({_listing(topics)})")
     if topic not in topics:
-        raise DataFormatError(f"bag {bag} has no topic {key}={topic}; {_listing(topics)}")
+        raise DataFormatError(f"bag {bag} has no topic {key}={topic}; {_listing(topics)}")  # as recorded
     msgtype, count = topics[topic]
     if msgtype not in types:
         raise DataFormatError(f"bag {bag}, {key}={topic}: message type {msgtype} is not supported for {role}; "
@@ -107,12 +115,9 @@ def _check_topic(bag: Path, topics: dict[str, tuple[str, int]], topic: str, key:
 
 def _messages(reader: Any, topic: str, stamps: str) -> Iterator[tuple[int, int, Any]]:
     """``(stamp ns, log time ns, message)`` of one topic in the bag's order."""
-    from rosbags.typesys import Stores, get_typestore
-
-    store = get_typestore(Stores.ROS2_HUMBLE)
     conns = [c for c in reader.connections if c.topic == topic]
     for conn, log_ns, raw in reader.messages(connections=conns):
-        msg = store.deserialize_cdr(raw, conn.msgtype)
+        msg = reader.deserialize(raw, conn.msgtype)
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec if stamps == "header" else log_ns
         yield int(stamp), int(log_ns), msg
 
@@ -190,13 +195,13 @@ def check_rosbag(cfg: Any) -> None:
             raise ConfigError(f"data.{key}={value!r}: choose one of {list(allowed)}")
     for key in ("odom_topic", "truth_topic"):
         topic = getattr(d, key)
-        if (topic is not None or key == "odom_topic") and not (isinstance(topic, str) and topic.startswith("/")):
-            raise ConfigError(f"data.{key}={topic!r}: give a topic name such as /odom")
+        if (topic is not None or key == "odom_topic") and not (isinstance(topic, str) and _TOPIC.fullmatch(topic)):
+            raise ConfigError(f"data.{key}={topic!r}: give a topic name as the bag has it, such as /odom or odom")
     check_gap(d.max_gap_s)
     bag = Path(d.bag)
     if not bag.exists():
         raise ConfigError(f"data.bag={d.bag}: no such file or folder")
-    if bag.is_file() and bag.suffix not in (".mcap", ".db3"):
+    if bag.is_file() and bag.suffix not in _SUFFIXES:
         raise ConfigError(f"data.bag={d.bag}: unknown storage {bag.suffix or '(no suffix)'!r}; give {_STORAGE_HINT}")
     try:
         topics = bag_topics(bag)
