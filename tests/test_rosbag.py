@@ -176,7 +176,7 @@ def test_pipeline_writes_ros2_odometry_that_reads_back(tmp_path: Path, kitti04: 
     table = pd.read_parquet(next((run_dir / "data" / "rosbag" / "drives").glob("*.parquet")))
     np.testing.assert_array_equal(table.stamp_ns.to_numpy(), stamps)
     est = pd.read_parquet(next((run_dir / "estimates" / "multi").rglob("*.parquet")))
-    out = run_dir / "ros2" / "multi" / "rosbag__bag.mcap"
+    out = run_dir / "ros2" / "multi" / "rosbag__bag" / "rosbag__bag.mcap"
     with out.open("rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         assert reader.get_header().profile == "ros2"
