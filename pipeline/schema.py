@@ -158,7 +158,9 @@ class DataConf:
     bag: str | None = None  # rosbag2 folder (MCAP or sqlite3 storage), or a .mcap / .db3 file
     odom_topic: str = "/odom"  # nav_msgs/msg/Odometry, geometry_msgs/msg/TwistStamped (or ...WithCovariance...)
     odom_from: str = "twist"  # twist (integrated over each step) or pose (pose differences)
-    truth_topic: str | None = None  # ground truth: nav_msgs/msg/Odometry or geometry_msgs/msg/PoseStamped
+    truth_topic: str | None = None  # ground truth: a pose topic (Odometry, PoseStamped, ...) or sensor_msgs/NavSatFix
+    truth_max_gap_s: float | None = 2.5  # rosbag truth: interpolated (and scored) only inside intervals up to this (s)
+    truth_align_m: float | None = 50.0  # rosbag GPS truth: fitted to the odometry over its first metres (null: all)
     stamps: str = "header"  # header (header.stamp) or log (the time the bag recorded the message)
     file: str | None = None  # CSV table: t, v, w (m/s, rad/s) or t, x, y[, heading] (m, rad)
     truth_file: str | None = None  # CSV ground truth: t, x, y[, heading]
@@ -227,7 +229,7 @@ class LogsConf:
     compression: str = "lz4"  # MCAP chunk compression: lz4 (fastest), zstd (smallest) or none
     rrd_float16: bool = False  # activity windows in the .rrd as float16 (the MCAP keeps float32)
     max_drives: int | None = None  # log only the first N drives of each data set (None: all)
-    ros2_odometry: bool = False  # track also writes ros2/<model>/<drive>.mcap: nav_msgs/msg/Odometry on /mcan/odom
+    ros2_odometry: bool = False  # track also writes the rosbag2 ros2/<model>/<drive>/: nav_msgs/msg/Odometry on /mcan/odom
 
 
 @dataclass

@@ -179,7 +179,7 @@ def track_drive(ctx: TrackContext, task: DriveTask) -> dict[str, Any]:
             from pipeline.ros2_out import write_estimate_odometry
 
             write_estimate_odometry(ctx.data_root / task.file, drive, res.x, res.y, res.heading,
-                                    ctx.run_dir / "ros2" / task.model / f"{safe_name(drive.name)}.mcap",
+                                    ctx.run_dir / "ros2" / task.model / safe_name(drive.name),
                                     model=task.model)
     sec, cpu = time.perf_counter() - t0, time.process_time() - c0
     drive_file = Path(os.path.relpath(ctx.data_root / task.file, ctx.run_dir)).as_posix()

@@ -200,7 +200,7 @@ def test_pipeline_on_a_csv_table(tmp_path: Path, kitti04: Drive) -> None:
     assert list(metrics.dataset) == ["csv"] and list(metrics.reference) == ["odometry dead reckoning"]
     table = pd.read_parquet(run_dir / "data" / "csv" / "drives" / "csv__poses.parquet")
     np.testing.assert_allclose(table.t, t - t[0], atol=1e-6)
-    with (run_dir / "ros2" / "multi" / "csv__poses.mcap").open("rb") as fh:
+    with (run_dir / "ros2" / "multi" / "csv__poses" / "csv__poses.mcap").open("rb") as fh:
         stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
                   for _, ch, _, m in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
                   if ch.topic == "/mcan/odom"]
