@@ -28,7 +28,7 @@ from pipeline.common import (
     write_text_atomic,
 )
 from pipeline.schema import Config
-from pipeline.sources.stamped import no_truth_note, reference_of
+from pipeline.sources.stamped import reference_of, scored_part, truth_notes
 from pipeline.studies import noise_study, true_distance
 from pipeline.validate import resolve_objective
 
@@ -82,8 +82,9 @@ def score(cfg: Config, run_dir: Path) -> dict[str, Any]:
         row: dict[str, Any] = {"model": rec.model, "dataset": rec.dataset, "drive": rec.drive, "status": rec.status}
         if rec.status == "ok":
             drive, est = pairs[(rec.model, rec.drive)]
-            e = evaluate(drive.xy, est[["x", "y"]].to_numpy(), distance=true_distance(drive))
-            row.update(e.to_dict(), reference=reference_of(drive))
+            gt, est_xy, covered = scored_part(drive, est[["x", "y"]].to_numpy())  # the poses the truth covers
+            e = evaluate(gt, est_xy, distance=true_distance(drive))
+            row.update(e.to_dict(), reference=reference_of(drive), **covered)
         else:
             row.update({m: float("inf") for m in METRICS})
             row["failed_step"] = rec.failed_step
@@ -117,7 +118,7 @@ def score(cfg: Config, run_dir: Path) -> dict[str, Any]:
     figures += [p for p in extra if p.is_file()]
     skipped = _skipped(cfg, run_dir)
     write_text_atomic(run_dir / "report.md", _report(cfg, run_dir, summary, table1, figures) + skipped
-                      + no_truth_note(metrics))
+                      + truth_notes(metrics, {name: d for (_, name), (d, _) in pairs.items()}))
     if table1 is not None:
         write_csv_atomic(table1, run_dir / "table1.csv")
         write_text_atomic(run_dir / "table1.md", table1_markdown(table1) + skipped)
