@@ -94,7 +94,8 @@ def write_bag(path: Path, topics: dict[str, tuple[str, list[Any], np.ndarray]], 
 
 def data_conf(bag: Path, **kw: Any) -> SimpleNamespace:
     base = {"bag": str(bag), "odom_topic": "/odom", "odom_from": "twist", "truth_topic": None, "stamps": "header",
-            "twist_rule": "next", "max_gap_s": 1.0, "sources": ["rosbag"]}
+            "twist_rule": "next", "max_gap_s": 1.0, "truth_max_gap_s": 2.5, "truth_align_m": 50.0,
+            "sources": ["rosbag"]}
     return SimpleNamespace(**{**base, **kw})
 
 
@@ -316,6 +317,8 @@ def test_settings_are_checked_before_any_stage(tmp_path: Path) -> None:
     for override, expected in [("data.odom_from=imu", "data.odom_from='imu'"),
                                ("data.max_gap_s=-1", "data.max_gap_s=-1"),
                                ("data.twist_rule=simpson", "data.twist_rule='simpson'"),
+                               ("data.truth_max_gap_s=0", "data.truth_max_gap_s=0"),
+                               ("data.truth_align_m=-5", "data.truth_align_m=-5"),
                                ("data.odom_topic=odom-raw", "data.odom_topic='odom-raw'"),
                                (f"data.bag={tmp_path / 'nope'}", "no such file or folder")]:
         with pytest.raises(ConfigError, match=re.escape(expected)):
@@ -385,3 +388,194 @@ def test_a_ros1_bag_with_topics_without_a_slash_is_read_directly(tmp_path: Path,
     np.testing.assert_array_equal(sd.extra["stamp_ns"], stamps)
     with pytest.raises(DataFormatError, match=r"has no topic data\.odom_topic=/odom; its topics: groundtruth"):
         read_rosbag_drive(data_conf(bag))  # a name must be given as recorded; the listing shows how
+
+
+# ------------------------------------------------------------------------------------------
+# ground truth topics: GPS (NavSatFix), AMCL-like PoseWithCovarianceStamped, sparse truth, gaps
+# ------------------------------------------------------------------------------------------
+COV_POSE, NAVSAT = "geometry_msgs/msg/PoseWithCovarianceStamped", "sensor_msgs/msg/NavSatFix"
+PLACE = (-27.4772, 153.0281)  # latitude, longitude (deg): QUT Gardens Point, Brisbane
+
+
+def curvy_drive(n_steps: int, dt: float = 0.05, speed: float = 5.0) -> Drive:
+    """A drive at ``speed`` m/s with ``n_steps`` steps of ``dt`` s, weaving left and right (turn rate up
+    to 0.25 rad/s), in an odometry frame whose start pose is (3 m, -2 m, 0.3 rad)."""
+    k = np.arange(n_steps)
+    return Drive.from_velocities(np.full(n_steps, speed * dt), 0.25 * dt * np.sin(2 * np.pi * k / 600), x0=3.0,
+                                 y0=-2.0, heading0=0.3, dt=dt)
+
+
+def positions_at(drive: Drive, stamps: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """The drive's positions ``(n, 2)`` (m) at the times ``at`` (ns), linear between its poses at ``stamps``."""
+    return np.column_stack([np.interp(at, stamps, a) for a in (drive.x, drive.y)])
+
+
+def navsat_messages(east: np.ndarray, north: np.ndarray, stamps: np.ndarray, sigma: float,
+                    no_fix: tuple[int, ...] = ()) -> list[Any]:
+    """GPS fixes at metres east/north of PLACE (geodesic forward on WGS84, independent of any map
+    projection), with a diagonal position covariance of std ``sigma`` (m); ``no_fix`` indices get
+    status -1 and latitude/longitude 0 as receivers without a fix publish them."""
+    from pyproj import Geod
+
+    n = stamps.size
+    lon, lat, _ = Geod(ellps="WGS84").fwd(np.full(n, PLACE[1]), np.full(n, PLACE[0]),
+                                          np.degrees(np.arctan2(east, north)), np.hypot(east, north))
+    cov = np.diag([sigma**2, sigma**2, (2 * sigma) ** 2]).ravel()
+    msgs = []
+    for k, ns in enumerate(stamps):
+        bad = k in no_fix
+        msgs.append(T[NAVSAT](header=_header(ns, "gps"),
+                              status=T["sensor_msgs/msg/NavSatStatus"](status=-1 if bad else 0, service=1),
+                              latitude=0.0 if bad else float(lat[k]), longitude=0.0 if bad else float(lon[k]),
+                              altitude=31.0, position_covariance=cov, position_covariance_type=2))
+    return msgs
+
+
+def cov_pose_messages(xy: np.ndarray, heading: np.ndarray, stamps: np.ndarray, sigma: float) -> list[Any]:
+    """``PoseWithCovarianceStamped`` in ``map`` as AMCL publishes it, x/y std ``sigma`` (m)."""
+    cov = np.zeros(36)
+    cov[[0, 7, 35]] = sigma**2, sigma**2, 0.01
+    return [T[COV_POSE](header=_header(ns, "map"), pose=T["geometry_msgs/msg/PoseWithCovariance"](
+        pose=_pose(p[0], p[1], h), covariance=cov)) for p, h, ns in zip(xy, heading, stamps, strict=True)]
+
+
+def test_fixes_project_to_metres_east_and_north() -> None:
+    from pipeline.sources.rosbag import project_fixes
+
+    east, north = np.array([0.0, 850.0, -1200.0, 30.0]), np.array([0.0, -400.0, 950.0, 2000.0])
+    msgs = navsat_messages(east, north, T0_NS + np.arange(4) * 10**9, 1.0)
+    lat, lon = np.array([m.latitude for m in msgs]), np.array([m.longitude for m in msgs])
+    x, y = project_fixes(lat, lon, PLACE[0], PLACE[1])
+    np.testing.assert_allclose(np.column_stack((x, y)), np.column_stack((east, north)), atol=0.01)  # 1 cm at 2 km
+
+
+def test_gps_truth_is_projected_and_fitted_to_the_odometry(tmp_path: Path, multiscale: Tracker) -> None:
+    from pipeline.sources.stamped import scored_part
+
+    drive = curvy_drive(1800)  # 90 s at 20 Hz, 450 m
+    stamps = jittered_stamps(drive.n_steps + 1, seed=5, dt=0.05, jitter=0.005)
+    gps_ns = np.arange(stamps[0] + 13_000_000, stamps[-1], 200_000_000)  # 5 Hz, its own clock phase
+    rng = np.random.default_rng(5)
+    sigma, angle, offset = 1.0, 1.1, np.array([120.0, -40.0])  # GPS frame: ENU, rotated and shifted
+    rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    clean = positions_at(drive, stamps, gps_ns)
+    enu = clean @ rot.T + offset + rng.normal(0.0, sigma, clean.shape)
+    no_fix = (7, 8, 200)
+    bag = write_bag(tmp_path / "bag", {"/odom": (ODOM, odometry_messages(drive, stamps), stamps),
+                                       "/fix": (NAVSAT, navsat_messages(enu[:, 0], enu[:, 1], gps_ns, sigma, no_fix),
+                                                gps_ns)})
+    conf = data_conf(bag, truth_topic="/fix")
+    check_rosbag(SimpleNamespace(data=conf, stages=["generate"]))
+    d = read_rosbag_drive(conf).drive
+    truth = d.meta["truth"]
+    assert truth["kind"] == "gps" and truth["n_no_fix"] == len(no_fix) and truth["n_fixes"] == gps_ns.size - 3
+    assert truth["median_horizontal_std_m"] == pytest.approx(sigma) and truth["covariance_types"] == {
+        "diagonal known": gps_ns.size - 3}
+    assert truth["origin_lat_deg"] == pytest.approx(PLACE[0], abs=0.01)
+    assert d.meta["frame_id"] == "odom" and truth["frame_id"] == "gps"  # moved into the odometry's frame
+    assert truth["align"]["rotation_deg"] == pytest.approx(-np.degrees(angle), abs=1.0)
+    assert truth["align"]["rms_m"] == pytest.approx(sigma * np.sqrt(2), rel=0.35)
+    cov = d.meta["truth_coverage"]
+    assert cov["dropped_before"] == 1 and cov["dropped_after"] == 1  # odometry before the first, after the last fix
+    exact = drive.xy[1:-1]  # the odometry poses at the kept stamps
+    err = np.hypot(*(d.xy - exact).T)
+    assert np.sqrt(np.mean(err**2)) < 1.5 * sigma and np.median(err) < 1.5 * sigma  # within the GPS noise
+    assert d.heading[0] == pytest.approx(drive.heading[1])  # the tracker starts from the odometry's heading
+    est = _track(multiscale, d)
+    gt, est_xy, extra = scored_part(d, est)
+    assert extra == {"truth_coverage": 1.0}
+    ate_gps, ate_exact = paper_ate_per_m(gt, est_xy, d.distance), paper_ate_per_m(exact, est, d.distance)
+    assert ate_exact < 1e-2 and ate_gps < 1.5e-2  # the tracker's own error and the GPS noise, ~2 sigma / 450 m
+    assert abs(ate_gps - ate_exact) < 3 * sigma / d.distance
+
+
+def test_gps_errors_are_named(tmp_path: Path) -> None:
+    drive = curvy_drive(200)  # 50 m
+    stamps = T0_NS + np.arange(drive.n_steps + 1) * 50_000_000
+    gps_ns = stamps[::4]
+    xy = positions_at(drive, stamps, gps_ns)
+    lost = navsat_messages(xy[:, 0], xy[:, 1], gps_ns, 1.0, no_fix=tuple(range(1, gps_ns.size)))
+    bag = write_bag(tmp_path / "lost", {"/odom": (ODOM, odometry_messages(drive, stamps), stamps),
+                                        "/fix": (NAVSAT, lost, gps_ns)})
+    assert "1 of 51 NavSatFix messages have a fix" in _reads(bag, truth_topic="/fix")
+    bag = write_bag(tmp_path / "ok", {"/odom": (ODOM, odometry_messages(drive, stamps), stamps),
+                                      "/fix": (NAVSAT, navsat_messages(xy[:, 0], xy[:, 1], gps_ns, 1.0), gps_ns)})
+    text = _reads(bag, truth_topic="/fix", truth_align_m=3.0)
+    assert "data.truth_align_m = 3 m" in text and "at least 5 m are needed" in text
+    assert text.endswith("raise data.truth_align_m")
+    assert read_rosbag_drive(data_conf(bag, truth_topic="/fix", truth_align_m=None)).drive.meta["truth"]["align"][
+        "window_m"] is None  # null: fitted over the whole drive
+
+
+@pytest.mark.parametrize("ros1", [False, True])
+def test_pose_with_covariance_truth(tmp_path: Path, kitti04: Drive, ros1: bool) -> None:
+    stamps = jittered_stamps(kitti04.n_steps + 1, seed=6)
+    topics = {"/odom": (ODOM, odometry_messages(kitti04, stamps), stamps),
+              "/amcl_pose": (COV_POSE, cov_pose_messages(kitti04.xy, kitti04.heading, stamps, 0.2), stamps + 1)}
+    bag = write_bag1(tmp_path / "run.bag", topics) if ros1 else write_bag(tmp_path / "bag", topics)
+    sd = read_rosbag_drive(data_conf(bag, truth_topic="/amcl_pose"))
+    d = sd.drive
+    np.testing.assert_allclose(d.xy, kitti04.xy, atol=1e-9)
+    np.testing.assert_allclose(d.heading, kitti04.heading, atol=1e-9)  # its own heading, in its own frame
+    assert d.meta["frame_id"] == "map" and d.meta["truth"]["median_horizontal_std_m"] == pytest.approx(0.2)
+    assert d.meta["truth_coverage"]["fraction"] == 1.0 and sd.extra["truth_covered"].all()
+
+
+def test_sparse_truth_is_not_an_odometry_gap(tmp_path: Path, multiscale: Tracker) -> None:
+    drive = curvy_drive(1200, speed=1.0)  # 60 s at 20 Hz, 1 m/s: a small robot
+    stamps = jittered_stamps(drive.n_steps + 1, seed=7, dt=0.05, jitter=0.005)
+    amcl_ns = np.arange(stamps[0], stamps[-1] + 1, 2_000_000_000)  # 0.5 Hz
+    xy = positions_at(drive, stamps, amcl_ns)
+    heading = np.interp(amcl_ns, stamps, drive.heading)
+    bag = write_bag(tmp_path / "bag", {"/odom": (ODOM, odometry_messages(drive, stamps), stamps),
+                                       "/amcl_pose": (COV_POSE, cov_pose_messages(xy, heading, amcl_ns, 0.05),
+                                                      amcl_ns)})
+    sd = read_rosbag_drive(data_conf(bag, truth_topic="/amcl_pose"))  # max_gap_s = 1 s holds the odometry only
+    d, cov = sd.drive, sd.drive.meta["truth_coverage"]
+    last = int(np.searchsorted(stamps, amcl_ns[-1], "right")) - 1  # odometry after the last pose is dropped
+    assert d.n_steps == last and cov["dropped_after"] == drive.n_steps - last and cov["dropped_before"] == 0
+    assert cov["fraction"] == 1.0 and cov["poses"] == [[0, last]] and cov["truth_median_interval_s"] == 2.0
+    assert cov["times_s"] == [[0.0, pytest.approx((stamps[last] - stamps[0]) / 1e9)]]
+    assert np.hypot(*(d.xy - drive.xy[:last + 1]).T).max() < 0.15  # a 2 m chord on a 4 m radius: 0.12 m off
+    assert "truth_max_gap_s = 1 s" in _reads(bag, truth_topic="/amcl_pose", truth_max_gap_s=1.0)
+    est = _track(multiscale, d)  # scores as against the exact track, to within the chords' error
+    ate_sparse = paper_ate_per_m(d.xy, est, d.distance)
+    ate_exact = paper_ate_per_m(drive.xy[:last + 1], est, d.distance)
+    assert ate_exact < 1e-2 and abs(ate_sparse - ate_exact) < 0.2 / d.distance
+
+
+def test_truth_gap_is_left_out_of_the_score(tmp_path: Path) -> None:
+    from pipeline.run import run
+
+    drive = curvy_drive(1200, speed=1.0)
+    stamps = jittered_stamps(drive.n_steps + 1, seed=8, dt=0.05, jitter=0.005)
+    truth_ns = np.arange(stamps[0] + 500_000_000, stamps[-1], 1_000_000_000)  # 1 Hz from 0.5 s on ...
+    truth_ns = truth_ns[(truth_ns < stamps[0] + 20.6e9) | (truth_ns > stamps[0] + 40.4e9)]  # ... a hole 20.5-40.5 s
+    xy, heading = positions_at(drive, stamps, truth_ns), np.interp(truth_ns, stamps, drive.heading)
+    bag = write_bag(tmp_path / "bag", {"/odom": (ODOM, odometry_messages(drive, stamps), stamps),
+                                       "/truth": (TRUTH, [T[TRUTH](header=_header(ns, "map"), pose=_pose(*p, h))
+                                                          for p, h, ns in zip(xy, heading, truth_ns, strict=True)],
+                                                  truth_ns)})
+    run_dir = tmp_path / "run"
+    res = run(cfg_of("data=rosbag", f"data.bag={bag}", "data.truth_topic=/truth", "data.twist_rule=next",
+                     "model=multiscale", "logs=off", "progress=false", "compute.n_jobs=1", "report.figures=false"),
+              run_dir)
+    d = read_drive(next((run_dir / "data" / "rosbag" / "drives").glob("*.parquet")))
+    cov = d.meta["truth_coverage"]
+    t = (stamps - stamps[0]) / 1e9
+    kept = t[cov["dropped_before"]:stamps.size - cov["dropped_after"]]
+    inside = (kept - kept[0] <= 20.0 + 1e-9) | (kept - kept[0] >= 40.0 - 1e-9)
+    assert cov["dropped_before"] == int(np.sum(t < 0.5)) and cov["n_covered"] == int(inside.sum())
+    assert len(cov["poses"]) == 2 and cov["times_s"][0][1] <= 20.0 <= cov["times_s"][1][0] - 19.9
+    row = res["score"]["metrics"].iloc[0]
+    assert row.n_poses == cov["n_covered"] and row.truth_coverage == pytest.approx(cov["fraction"])
+    assert 0.6 < row.truth_coverage < 0.7 and row.paper_ate_per_m < 5e-3
+    est = pd.read_parquet(next((run_dir / "estimates" / "multi").rglob("*.parquet")))[["x", "y"]].to_numpy()
+    mask = np.zeros(d.n_steps + 1, dtype=bool)
+    for a, b in cov["poses"]:
+        mask[a:b + 1] = True
+    assert row.ate == pytest.approx(np.sqrt(np.mean(np.sum((est[mask] - d.xy[mask]) ** 2, axis=1))))
+    report = (run_dir / "report.md").read_text()
+    (a0, b0), (a1, b1) = cov["poses"]
+    assert f"scored on {cov['n_covered']} of {d.n_steps + 1} poses" in report
+    assert f"poses {a0}–{b0}" in report and f"poses {a1}–{b1}" in report and "`data.truth_max_gap_s` = 2.5 s" in report
