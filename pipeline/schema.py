@@ -229,7 +229,7 @@ class LogsConf:
     compression: str = "lz4"  # MCAP chunk compression: lz4 (fastest), zstd (smallest) or none
     rrd_float16: bool = False  # activity windows in the .rrd as float16 (the MCAP keeps float32)
     max_drives: int | None = None  # log only the first N drives of each data set (None: all)
-    ros2_odometry: bool = False  # track also writes the rosbag2 ros2/<model>/<drive>/: nav_msgs/msg/Odometry on /mcan/odom
+    ros2_odometry: bool = False  # track also writes the rosbag2 ros2/<model>/<drive>/ (Odometry on /mcan/odom)
 
 
 @dataclass
