@@ -46,7 +46,7 @@ reproduce: $(STAMP)  ## the paper's Table I protocol on the paper's drives and K
 tune: $(STAMP)  ## genetic-algorithm tuning of the ring and the sheets
 	$(PY) -m pipeline experiment=tune $(ARGS)
 
-ui: $(STAMP)  ## MLflow UI of the tracking store on http://127.0.0.1:5000 (ARGS='--port 5001 tracking.uri=...')
+ui: $(STAMP)  ## MLflow UI of the tracking store on 127.0.0.1:5000; prints the URL of its runs table (ARGS='--port 5001 tracking.uri=...')
 	$(PY) -m pipeline.mlflow_store ui $(ARGS)
 
 screenshots: $(STAMP)  ## render a demo recording in Rerun's web viewer (headless Chromium) -> docs/rerun_layout.png

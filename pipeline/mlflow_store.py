@@ -9,9 +9,12 @@ nothing. What one run puts on record:
   ATE/m mean and std, ATE, max error, failed and path counts), ``objective`` and
   ``time/<stage>_s`` from ``timings.json``;
 - tags: ``experiment``, ``seed``, ``git_commit``, ``status`` (running, ok, failed,
-  interrupted), ``error``, ``command``, ``overrides``, ``run_dir``; MLflow's own status is
-  FINISHED, FAILED or KILLED;
-- artifacts: report, metrics, Table I, figures, network parameters, config and status files,
+  interrupted), ``error``, ``command``, ``overrides``, ``run_dir``, and which processes ran and
+  recorded it (``host``, ``pid``, ``pid_started``, ``recorder_pid``, ``recorder_pid_started``);
+  MLflow's own status is FINISHED, FAILED or KILLED, its start and end times those of
+  ``status.json``;
+- artifacts: report (``report.md`` and ``report.html``, the same with its figures embedded, which
+  the MLflow UI shows), metrics, Table I, figures, network parameters, config and status files,
   and ``logs.txt`` listing the MCAP / Rerun run logs (the files themselves with
   ``tracking.log_files=true``).
 
@@ -20,7 +23,9 @@ on tracking. So :func:`start` hands the work to a helper process (``python -m
 pipeline.mlflow_store helper``): it imports mlflow and opens the MLflow run while the stages
 compute, and :meth:`Tracker.finish` sends it the outcome through a pipe and waits for the
 files to be logged. If the pipeline process dies before it finishes (``kill -9``), the pipe
-closes and the helper records the run as KILLED.
+closes and the helper records the run as KILLED. If both die, the run stays RUNNING until the
+store is next opened here (by the next run's helper or ``make ui``): :func:`mark_stale` closes
+it as KILLED once neither of its processes runs on this host.
 
 A sweep is one parent run with one child run per job: :class:`SweepTracking` (registered in
 ``conf/config.yaml`` as ``hydra.callbacks.tracking``) opens the parent in ``on_multirun_start``
@@ -78,6 +83,11 @@ RUN_GLOBS = ("figures/*.png", "tune/*.png", "data/*/map.png", ".hydra/*.yaml")
 SWEEP_FILES = ("summary.csv", "multirun.yaml", "optimization_results.yaml")
 LOG_GLOBS = ("logs/**/*.mcap", "logs/**/*.rrd")
 LOCAL_UI = "http://127.0.0.1:5000"  # where `make ui` serves a local store
+#: Tag of a new experiment: a model-training one (``mlflow.experimentKind``, which MLflow 3 UIs read;
+#: 3.16's UI picks its view by the URL below instead, see docs/tracking.md).
+EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
+#: MLflow 3.16's UI shows an experiment as model training (runs table) with this query, else as GenAI.
+UI_VIEW = "workflowType=machine_learning"
 #: Environment of the helper and of ``make ui``: no usage reports sent by MLflow (offline, private),
 #: no library warnings in the helper's log.
 QUIET_ENV = {"MLFLOW_DISABLE_TELEMETRY": "true", "DO_NOT_TRACK": "1", "PYTHONWARNINGS": "ignore"}
@@ -107,6 +117,22 @@ def artifact_root(uri: str) -> str | None:
     """Where a local store keeps its artifacts: ``mlartifacts/`` beside the database file (a server decides itself)."""
     path = sqlite_file(uri)
     return (Path(path).parent / "mlartifacts").as_uri() if path and Path(path).is_absolute() else None
+
+
+def ui_url(base: str, experiment_id: str, run_id: str | None = None) -> str:
+    """The MLflow UI page of an experiment's runs table (or of one run) under ``base``, in the model-training view."""
+    page = f"runs/{run_id}" if run_id else "runs"
+    return f"{base.rstrip('/')}/#/experiments/{experiment_id}/{page}?{UI_VIEW}"
+
+
+def _epoch_ms(iso: str | None = None) -> int:
+    """ms since the epoch of an ISO time (``status.json``'s ``started``, ``ended``); now when None or unreadable."""
+    from datetime import datetime
+
+    if iso:
+        with contextlib.suppress(TypeError, ValueError):
+            return round(datetime.fromisoformat(iso).timestamp() * 1000)
+    return round(time.time() * 1000)
 
 
 def check_tracking(cfg: Config) -> None:
@@ -258,6 +284,52 @@ def run_artifacts(folder: Path, kind: str, log_files: bool) -> list[tuple[Path, 
     return out
 
 
+#: Style of ``report.html``: bordered tables, figures no wider than the page.
+REPORT_CSS = ("body{font-family:sans-serif;margin:1em}table{border-collapse:collapse;margin:0.5em 0}"
+              "th,td{border:1px solid #ccc;padding:2px 8px;text-align:right}img{max-width:100%;display:block}")
+REPORT_EMBED_MAX = 20 * 2**20  # bytes of figures embedded in report.html; past it they stay links
+
+
+def report_html(run_dir: Path) -> str | None:
+    """``report.md`` as one HTML page with its figures embedded as ``data:`` URIs; None without a report.
+
+    MLflow 3.16's UI shows a markdown artifact's relative images as their links, not as images,
+    and an HTML artifact in a sandboxed frame of its own, where only embedded images load. A
+    figure that is not a file inside the run folder, or past :data:`REPORT_EMBED_MAX` bytes of
+    figures, stays a link.
+    """
+    import base64
+    import html
+    import mimetypes
+    from urllib.parse import unquote
+
+    from markdown_it import MarkdownIt  # a dependency of rich
+
+    try:
+        text = (run_dir / "report.md").read_text()
+    except (OSError, UnicodeDecodeError):
+        return None
+    md = MarkdownIt("commonmark", {"html": False}).enable("table")
+    tokens = md.parse(text)
+    root, embedded = run_dir.resolve(), 0
+    for image in (c for t in tokens for c in t.children or [] if c.type == "image"):
+        src = unquote(str(image.attrGet("src") or ""))
+        path = (run_dir / src).resolve()
+        if not src or ":" in src or not path.is_relative_to(root):
+            continue
+        try:
+            data = path.read_bytes()
+        except OSError:  # not there (or not a file): the link stays
+            continue
+        embedded += len(data)
+        if embedded > REPORT_EMBED_MAX:
+            break
+        mime = mimetypes.guess_type(path.name)[0] or "application/octet-stream"
+        image.attrSet("src", f"data:{mime};base64,{base64.b64encode(data).decode()}")
+    return (f'<!DOCTYPE html>\n<html><head><meta charset="utf-8"><title>{html.escape(run_dir.name)}</title>'
+            f"<style>{REPORT_CSS}</style></head><body>\n{md.renderer.render(tokens, md.options, {})}</body></html>\n")
+
+
 def log_paths(run_dir: Path) -> list[str]:
     """Absolute paths of the run's MCAP / Rerun logs."""
     return [str(p.resolve()) for g in LOG_GLOBS for p in sorted(run_dir.glob(g))]
@@ -277,17 +349,22 @@ class _Recording:
         with store_lock(msg["uri"]):  # the first client of a new database file creates its tables
             self.client = MlflowClient(tracking_uri=msg["uri"])
             self.experiment_id = self._experiment(msg["experiment"], msg.get("artifact_root"))
-        tags = dict(msg["tags"])
+        from pipeline.status import this_process
+
+        me = this_process()  # the recorder: with the pipeline's process gone too, the run is stale
+        tags = {**msg["tags"], "recorder_pid": str(me["pid"]), "recorder_pid_started": str(me["pid_started"])}
         if msg.get("parent_run_id"):
             tags["mlflow.parentRunId"] = msg["parent_run_id"]
-        run = self.client.create_run(self.experiment_id, run_name=msg["run_name"], tags=tags)
+        run = self.client.create_run(self.experiment_id, start_time=msg.get("start_ms"), run_name=msg["run_name"],
+                                     tags=tags)
         self.run_id = run.info.run_id
         self._log_batch(params=msg["params"])
         base = msg["uri"] if msg["uri"].startswith("http") else LOCAL_UI
         self.record = {
             "uri": msg["uri"], "experiment": msg["experiment"], "experiment_id": self.experiment_id,
             "run_id": self.run_id, "parent_run_id": msg.get("parent_run_id"), "status": "RUNNING",
-            "link": f"{base.rstrip('/')}/#/experiments/{self.experiment_id}/runs/{self.run_id}"}
+            "recorder_pid": me["pid"], "recorder_pid_started": me["pid_started"],
+            "link": ui_url(base, self.experiment_id, self.run_id)}
         old = _read_json(self.folder / RECORD)  # the pipeline may have ended first (a loaded machine)
         _write_json(self.folder / RECORD, {**(old if isinstance(old, dict) else {}), **self.record})
 
@@ -297,7 +374,7 @@ class _Recording:
         exp = self.client.get_experiment_by_name(name)
         if exp is None:
             try:
-                return str(self.client.create_experiment(name, artifact_location=location))
+                return str(self.client.create_experiment(name, artifact_location=location, tags=EXPERIMENT_KIND))
             except MlflowException:  # created meanwhile by another run
                 exp = self.client.get_experiment_by_name(name)
                 if exp is None:
@@ -305,6 +382,9 @@ class _Recording:
         if exp.lifecycle_stage != "active":
             raise RuntimeError(f"MLflow experiment {name!r} is deleted in {self.msg['uri']}: restore it "
                                "(mlflow experiments restore) or choose tracking.experiment=<another name>")
+        for key, value in EXPERIMENT_KIND.items():  # an experiment made before the tag was set, or by hand
+            if key not in exp.tags:
+                self.client.set_experiment_tag(exp.experiment_id, key, value)
         return str(exp.experiment_id)
 
     def _log_batch(self, params: dict[str, str] | None = None, metrics: dict[str, float] | None = None,
@@ -333,9 +413,12 @@ class _Recording:
             self.client.log_artifact(self.run_id, str(path), folder)
         if kind != "sweep":
             self.client.log_text(self.run_id, "\n".join(log_paths(self.folder)) + "\n", "logs.txt")
+            page = report_html(self.folder)
+            if page is not None:
+                self.client.log_text(self.run_id, page, "report.html")
         if end.get("traceback"):
             self.client.log_text(self.run_id, end["traceback"], "error.txt")
-        self.client.set_terminated(self.run_id, MLFLOW_STATUS.get(status, "KILLED"))
+        self.client.set_terminated(self.run_id, MLFLOW_STATUS.get(status, "KILLED"), end_time=end.get("end_ms"))
         old = _read_json(self.folder / RECORD)  # keep what the pipeline added meanwhile
         _write_json(self.folder / RECORD, {**(old if isinstance(old, dict) else {}), **self.record,
                                            "status": MLFLOW_STATUS.get(status, "KILLED")})
@@ -362,10 +445,97 @@ def store_lock(uri: str) -> Iterator[None]:
             fcntl.flock(lock, fcntl.LOCK_UN)
 
 
+def _pages(search: Any, *args: Any, **kwargs: Any) -> Iterator[Any]:
+    """Every result of an MLflow ``search_*`` call, page after page."""
+    token = None
+    while True:
+        page = search(*args, page_token=token, **kwargs)
+        yield from page
+        token = page.token
+        if not token:
+            return
+
+
+def mark_stale(client: Any, keep: str | None = None) -> list[str]:
+    """Close the RUNNING runs of the store whose two processes are gone from this host; their names.
+
+    A run names the host, its pipeline process (tags ``pid``, ``pid_started``) and its recorder
+    (``recorder_pid``, ``recorder_pid_started``); when neither runs any more (both killed: out of
+    memory, a reboot, ``kill -9`` of both; or the recorder failed), nothing will close it. It is
+    closed as KILLED with an ``error`` saying so, or, when the pipeline had reported how it ended
+    (tag ``status`` not ``running``), with that outcome and a note that its record is incomplete.
+    Runs of other hosts, runs without these tags and the run ``keep`` are left alone.
+    """
+    import socket
+
+    from mlflow.entities import ViewType
+
+    from pipeline.status import process_alive
+
+    host = socket.gethostname()
+    ids = [e.experiment_id for e in _pages(client.search_experiments, view_type=ViewType.ACTIVE_ONLY)]
+    if not ids or "'" in host:
+        return []
+    closed = []
+    for run in _pages(client.search_runs, ids, f"attributes.status = 'RUNNING' and tags.host = '{host}'"):
+        tags = run.data.tags
+        if run.info.run_id == keep or not (tags.get("pid") and tags.get("recorder_pid")):
+            continue
+        if any(process_alive({"host": host, "pid": tags[k], "pid_started": tags.get(f"{k}_started")}) is not False
+               for k in ("pid", "recorder_pid")):
+            continue
+        _close_stale(client, run, host)
+        closed.append(run.info.run_name or run.info.run_id)
+    return closed
+
+
+def _close_stale(client: Any, run: Any, host: str) -> None:
+    """Close one run found by :func:`mark_stale`; end time: the end in its ``status.json``, else its last change."""
+    from mlflow.entities import RunTag
+
+    tags, run_id = run.data.tags, run.info.run_id
+    gone = (f"its process (pid {tags['pid']}) and its recorder (pid {tags['recorder_pid']}) are gone from {host}, "
+            "found when the store was next opened")
+    outcome = tags.get("status", "running")
+    if outcome == "running":  # how it ended was never reported
+        why = f"killed without a record of how it ended: {gone}"
+        new = {"status": "interrupted", "error": why, "mlflow.note.content": f"interrupted: {why}"}
+    else:  # it ended, but its files or its end were not all logged (see tracking.log in its folder)
+        new = {"mlflow.note.content": f"{outcome}; the record is incomplete: {gone}"}
+    folder = Path(tags.get("run_dir") or "/nonexistent")
+    status = _read_json(folder / "status.json")
+    ended = status.get("ended") if isinstance(status, dict) else None
+    stamps = [p.stat().st_mtime for p in (folder / "run.log", folder / "status.json") if p.is_file()]
+    end_ms = _epoch_ms(ended) if ended else round(max(stamps) * 1000) if stamps else _epoch_ms()
+    final = MLFLOW_STATUS.get(outcome, "KILLED")
+    client.log_batch(run_id, tags=[RunTag(k, v[:8000]) for k, v in new.items()])
+    client.set_terminated(run_id, final, end_time=max(end_ms, run.info.start_time))
+    record = _read_json(folder / RECORD)
+    if isinstance(record, dict) and record.get("run_id") == run_id:
+        with contextlib.suppress(OSError):
+            _write_json(folder / RECORD, {**record, "status": final})
+
+
 def _write_json(path: Path, data: dict[str, Any]) -> None:
     from pipeline.files import write_text_atomic
 
     write_text_atomic(path, json.dumps(data, indent=2) + "\n")
+
+
+def _while_running(rec: _Recording) -> None:
+    """The helper's work while the stages compute: :func:`mark_stale`, and the import :func:`report_html` needs.
+
+    A failure to close other runs is written to the helper's log, never this run's.
+    """
+    try:
+        closed = mark_stale(rec.client, keep=rec.run_id)
+    except Exception:  # other runs' records: a failure here is logged, never this run's
+        traceback.print_exc()
+    else:
+        if closed:
+            print(f"closed as KILLED, their processes gone from this host: {', '.join(closed)}", flush=True)
+    if rec.msg["kind"] != "sweep":
+        import markdown_it  # noqa: F401  (0.1-0.2 s: now, not in report_html at the end, which the run waits for)
 
 
 def _helper() -> int:
@@ -385,15 +555,18 @@ def _helper() -> int:
         with contextlib.suppress(OSError):
             replies.write(json.dumps(data) + "\n")
 
-    def failed(exc: Exception) -> int:
-        """Report a store failure to the pipeline (which warns) and in ``tracking.json`` (if it is gone)."""
+    def failed(exc: Exception, opened: bool) -> int:
+        """Report a store failure to the pipeline (which warns) and in ``tracking.json`` (if it is gone).
+
+        ``opened``: the MLflow run was opened, so its record is there but incomplete.
+        """
         traceback.print_exc()
         text = f"{type(exc).__name__}: {exc}"
         reply(error=text)
         old = _read_json(folder / RECORD)
         with contextlib.suppress(OSError):
-            _write_json(folder / RECORD, {**(old if isinstance(old, dict) else {}), "status": "NOT RECORDED",
-                                          "error": text})
+            _write_json(folder / RECORD, {**(old if isinstance(old, dict) else {}),
+                                          "status": "INCOMPLETE" if opened else "NOT RECORDED", "error": text})
         return 1
 
     line = sys.stdin.readline()
@@ -404,15 +577,16 @@ def _helper() -> int:
     try:
         rec = _Recording(msg)
     except Exception as exc:  # any failure to reach the store is reported, never raised into a run
-        return failed(exc)
+        return failed(exc, opened=False)
     reply(run_id=rec.run_id)
+    _while_running(rec)
     line = sys.stdin.readline()
     why = _NO_FINISH["sweep" if msg["kind"] == "sweep" else "run"]
     end = json.loads(line) if line else {"status": "interrupted", "error": why}
     try:
         rec.close(end)
     except Exception as exc:  # as above
-        return failed(exc)
+        return failed(exc, opened=True)
     reply(run_id=rec.run_id, done=True)
     return 0
 
@@ -476,8 +650,10 @@ class Tracker:
         when the run has a status record. Waits up to ``tracking.wait_s`` for the record to be
         complete, then leaves the helper to complete it in the background (a loaded machine);
         returns the MLflow run id, or None when the run could not be recorded (with a warning).
-        With ``quiet`` (a failed run, whose error lines end the terminal output) the outcome is
-        written to the run's log file only. Only the first call does anything.
+        The run's MLflow end time is the ``ended`` of its status record (else now). A server
+        that does not answer at the end is reported as an incomplete record, not as the run's
+        outcome. With ``quiet`` (a failed run, whose error lines end the terminal output) the
+        outcome is written to the run's log file only. Only the first call does anything.
         """
         proc = self._proc
         if proc is None or proc.stdin is None:
@@ -486,7 +662,8 @@ class Tracker:
         recorded = (self._record.data.get("error") if self._record is not None else None) or {}
         text = f"{recorded['type']}: {recorded['message']}" if error is not None and recorded else _error_text(error)
         msg = {"status": status, "error": text, "traceback": _traceback_text(error),
-               "objective": objective if isinstance(objective, float) and math.isfinite(objective) else None}
+               "objective": objective if isinstance(objective, float) and math.isfinite(objective) else None,
+               "end_ms": _epoch_ms(self._record.data.get("ended") if self._record is not None else None)}
         with contextlib.suppress(OSError):  # a helper that already failed has closed its end
             proc.stdin.write((json.dumps(msg) + "\n").encode())
             proc.stdin.close()
@@ -500,25 +677,49 @@ class Tracker:
         self._proc = None
         _release(proc)
         wait = time.monotonic() - t0
-        details = (self._folder or Path()) / HELPER_LOG
         if self._folder is not None:  # what tracking cost this process: opening it and waiting at the end
             rec = _read_json(self._folder / RECORD)
             _write_json(self._folder / RECORD, {**(rec if isinstance(rec, dict) else {}),
                                                 "start_s": round(self.start_s, 3), "wait_s": round(wait, 3)})
+        return self._say_outcome(MLFLOW_STATUS.get(status, "KILLED"), done, wait, quiet)
+
+    def _say_outcome(self, status: str, done: bool, wait: float, quiet: bool) -> str | None:
+        """One line on the record at the end of the run (see :meth:`finish`); the run id when it is or will be whole."""
         from pipeline.logfile import to_log_file
 
         say = functools.partial(to_log_file, log.name) if quiet else log.log
+        folder = self._folder or Path()
+        details = folder / HELPER_LOG
         if done:
-            say(logging.INFO, "tracking: MLflow run %s (%s) in %s", self._run_id, MLFLOW_STATUS.get(status, "KILLED"),
-                self._uri)
+            say(logging.INFO, "tracking: MLflow run %s (%s) in %s", self._run_id, status, self._uri)
             return self._run_id
-        if self._error is not None or self._eof:
-            why = self._error or "the recording process ended before the record was complete"
+        why = self._error or ("the recording process ended before the record was complete" if self._eof else None)
+        if urlparse(self._uri).scheme in ("http", "https"):  # a server gone is the plainer reason
+            why = _server_silent(self._uri) or why
+        if why is not None and self._run_id is None:
             say(logging.WARNING, "tracking: the run was not recorded in %s: %s (details: %s)", self._uri, why, details)
             return None
+        if why is not None:
+            say(logging.WARNING, "tracking: the MLflow record of this run is incomplete: %s; everything is in the run "
+                "folder %s (details: %s there)", why, folder, HELPER_LOG)
+            return None
         say(logging.INFO, "tracking: MLflow run %s (%s) in %s, completed in the background (after %.1f s; details: %s)",
-            self._run_id or "(being opened)", MLFLOW_STATUS.get(status, "KILLED"), self._uri, wait, details)
+            self._run_id or "(being opened)", status, self._uri, wait, details)
         return self._run_id
+
+
+def _server_silent(uri: str, timeout_s: float = 1.0) -> str | None:
+    """Why the MLflow server at ``uri`` does not answer ``GET /health`` within ``timeout_s`` s; None if it does."""
+    import urllib.error
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout_s) as reply:
+            if reply.status == 200:
+                return None
+            return f"the server {uri} answers /health with {reply.status}"
+    except (urllib.error.URLError, OSError, ValueError) as exc:
+        return f"the server {uri} does not answer ({getattr(exc, 'reason', exc)})"
 
 
 def _release(proc: subprocess.Popen[bytes]) -> None:
@@ -584,19 +785,22 @@ def _sweep_parent(job_dir: Path) -> dict[str, Any] | None:
 
 
 def _base_tags(cfg: Config | DictConfig, record: RunRecord | None, kind: str) -> dict[str, str]:
+    from pipeline.status import this_process
+
     if record is not None:
         git = record.data.get("git") or {}
         command = record.data.get("command") or ""
+        proc = {k: record.data.get(k) for k in ("pid", "host", "pid_started")}
     else:
         from pipeline.provenance import git_info
         from pipeline.status import command_line
 
-        git, command = git_info(), command_line()
+        git, command, proc = git_info(), command_line(), this_process()
     commit = git.get("commit") or "unknown"
     tags = {"experiment": str(cfg.experiment_name), "seed": str(cfg.seed), "git_commit": commit,
             "git_dirty": str(git.get("dirty")).lower(), "status": "running", "kind": kind, "command": command,
             "mlflow.source.name": "python -m pipeline", "mlflow.source.type": "LOCAL",
-            "mlflow.user": os.environ.get("USER", "unknown")}
+            "mlflow.user": os.environ.get("USER", "unknown"), **{k: str(v) for k, v in proc.items() if v is not None}}
     if commit != "unknown":
         tags["mlflow.source.git.commit"] = commit
     return tags
@@ -633,7 +837,8 @@ def start(cfg: Config | DictConfig, run_dir: str | Path, record: RunRecord | Non
     msg = {"kind": "job" if job else "run", "uri": uri, "experiment": sweep["experiment"] if sweep else t.experiment,
            "artifact_root": artifact_root(uri), "dir": str(run_dir), "log_files": t.log_files,
            "run_name": f"{cfg.experiment_name} #{job[1]}" if job else run_dir.name,
-           "parent_run_id": parent or (sweep or {}).get("run_id"), "tags": tags, "params": flat_params(cfg)}
+           "parent_run_id": parent or (sweep or {}).get("run_id"), "tags": tags, "params": flat_params(cfg),
+           "start_ms": _epoch_ms(record.data.get("started") if record is not None else None)}
     tracker = _spawn(msg, run_dir, t.timeout_s, t.wait_s, record)
     tracker.start_s = time.perf_counter() - t0
     return tracker
@@ -672,7 +877,8 @@ class SweepTracking(Callback):
                 "overrides": shlex.join(OmegaConf.select(config, "hydra.overrides.task", default=[]) or [])}
         msg = {"kind": "sweep", "uri": uri, "experiment": config.tracking.experiment,
                "artifact_root": artifact_root(uri), "dir": str(sweep_dir), "log_files": False,
-               "run_name": sweep_dir.name, "parent_run_id": None, "tags": tags, "params": params}
+               "run_name": sweep_dir.name, "parent_run_id": None, "tags": tags, "params": params,
+               "start_ms": _epoch_ms()}
         self._tracker = _spawn(msg, sweep_dir, float(config.tracking.timeout_s), float(config.tracking.wait_s))
         if self._tracker.run_id() is None:  # the jobs need the parent's id before they start
             self._tracker.finish("failed")
@@ -694,8 +900,27 @@ class SweepTracking(Callback):
 # --- command line --------------------------------------------------------------------------
 
 
+def _ui_page(uri: str, experiment: str, base: str) -> tuple[str, list[str]]:
+    """The page ``make ui`` opens (the experiment's runs table) and the stale runs it closed (:func:`mark_stale`)."""
+    if not Path(sqlite_file(uri)).is_file():  # no run recorded yet: the server creates the store
+        return base + "/", []
+    from mlflow.tracking import MlflowClient
+
+    with store_lock(uri):
+        client = MlflowClient(tracking_uri=uri)
+        closed = mark_stale(client)
+        exp = client.get_experiment_by_name(experiment)
+    if exp is None or exp.lifecycle_stage != "active":
+        return base + "/", closed
+    return ui_url(base, exp.experiment_id), closed
+
+
 def _ui(args: list[str]) -> int:
-    """``make ui``: the MLflow UI of the configured local store on http://127.0.0.1:<port>."""
+    """``make ui``: the MLflow UI of the configured local store on http://127.0.0.1:<port>.
+
+    Prints the page of the experiment's runs table (in the model-training view); first closes
+    the runs left RUNNING by processes gone from this host (:func:`mark_stale`).
+    """
     import argparse
 
     from hydra import compose, initialize_config_dir
@@ -719,7 +944,19 @@ def _ui(args: list[str]) -> int:
     uri = resolve_uri(uri)
     root = artifact_root(uri)
     assert root is not None
-    print(f"MLflow UI of {uri}: http://127.0.0.1:{opts.port}/ (Ctrl-C stops it)", flush=True)
+    os.environ.update(QUIET_ENV)
+    from mlflow.exceptions import MlflowException
+    from sqlalchemy.exc import SQLAlchemyError
+
+    try:
+        page, closed = _ui_page(uri, str(cfg.tracking.experiment), f"http://127.0.0.1:{opts.port}")
+    except (MlflowException, SQLAlchemyError, OSError) as exc:
+        first = (str(exc).splitlines() or [""])[0]
+        print(f"error: cannot open the store {uri}: {type(exc).__name__}: {first}", file=sys.stderr)
+        return 2
+    print(f"MLflow UI of {uri}: {page} (Ctrl-C stops it)", flush=True)
+    if closed:
+        print(f"closed as KILLED, their processes gone from this host: {', '.join(closed)}", flush=True)
     cmd = [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(opts.port),
            "--backend-store-uri", uri, "--default-artifact-root", root, "--workers", "1"]
     os.execve(sys.executable, cmd, {**os.environ, **QUIET_ENV, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})

@@ -7,9 +7,11 @@ Every test runs the pipeline as a user does (``python -m pipeline ...``) into a 
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -17,6 +19,7 @@ import sys
 import time
 import urllib.request
 from collections.abc import Iterator
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +30,7 @@ from mcan.errors import ConfigError
 from pipeline.mlflow_store import RECORD, check_tracking, flat_params, resolve_uri, store_lock
 from pipeline.run import CONF_DIR
 from pipeline.schema import register, to_object
+from pipeline.status import process_alive, this_process
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -165,6 +169,44 @@ def test_the_store_is_searchable_and_its_schema_current(local_run: tuple[str, Pa
     assert version == ScriptDirectory.from_config(_get_alembic_config(uri)).get_current_head()
 
 
+def _epoch_s(iso: str) -> float:
+    return datetime.fromisoformat(iso).timestamp()
+
+
+def test_the_mlflow_run_starts_and_ends_when_the_run_did(local_run: tuple[str, Path]) -> None:
+    uri, run_dir = local_run
+    (run,) = runs_of(uri)
+    status = json.loads((run_dir / "status.json").read_text())
+    assert run.info.start_time / 1000 == pytest.approx(_epoch_s(status["started"]), abs=1.0)
+    assert run.info.end_time / 1000 == pytest.approx(_epoch_s(status["ended"]), abs=1.0)
+    assert (run.info.end_time - run.info.start_time) / 1000 == pytest.approx(status["duration_s"], abs=1.0)
+
+
+def test_the_report_shows_its_figures_in_the_ui(local_run: tuple[str, Path], tmp_path: Path) -> None:
+    """MLflow's UI shows report.md's relative images as links: report.html embeds the same figures."""
+    uri, run_dir = local_run
+    (run,) = runs_of(uri)
+    files = artifacts(uri, run.info.run_id)
+    links = re.findall(r"!\[[^\]]*\]\(([^)\s]+)\)", (run_dir / "report.md").read_text())
+    assert links and set(links) <= files  # the markdown's links resolve in the artifact store
+    assert "report.html" in files
+    page = Path(client(uri).download_artifacts(run.info.run_id, "report.html", str(tmp_path))).read_text()
+    sources = re.findall(r'<img src="([^"]*)"', page)
+    assert len(sources) == len(links) and all(s.startswith("data:image/png;base64,") for s in sources)
+    stored = [Path(client(uri).download_artifacts(run.info.run_id, f, str(tmp_path))).read_bytes() for f in links]
+    assert [base64.b64decode(s.split(",", 1)[1]) for s in sources] == stored
+    assert "<table>" in page and "paper ATE/m" in page
+
+
+def test_the_experiment_opens_on_its_runs_table(local_run: tuple[str, Path]) -> None:
+    uri, run_dir = local_run
+    exp = client(uri).get_experiment_by_name("mcan")
+    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
+    record = json.loads((run_dir / RECORD).read_text())
+    assert record["link"].endswith(f"/#/experiments/{exp.experiment_id}/runs/{record['run_id']}"
+                                   "?workflowType=machine_learning")
+
+
 # --- failures, interrupts, kills --------------------------------------------------------------
 
 
@@ -179,14 +221,38 @@ def test_a_failed_run_is_failed_with_its_error(tmp_path: Path) -> None:
     assert "error.txt" in artifacts(uri, run.info.run_id)
 
 
-def _start_pipeline(tmp_path: Path, *args: str) -> subprocess.Popen[str]:
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline", *args], cwd=ROOT, text=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+def _start_pipeline(tmp_path: Path, *args: str, output: int | None = subprocess.DEVNULL,
+                    session: bool = False) -> subprocess.Popen[str]:
+    """Start a run into ``tmp_path/run``; return once its MLflow run is open.
+
+    ``output``: where its stdout goes (``PIPE``: with its stderr); ``session``: in a process group of its own.
+    """
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline", *args], cwd=ROOT, text=True, stdout=output,
+                            stderr=subprocess.STDOUT if output == subprocess.PIPE else subprocess.PIPE,
+                            start_new_session=session)
     deadline = time.monotonic() + 120
-    while not (tmp_path / "run" / "tracking.json").is_file():  # the MLflow run is open
+    while "run_id" not in (_read(tmp_path / "run" / RECORD) or {}):  # the MLflow run is open
         assert proc.poll() is None and time.monotonic() < deadline, "the run ended before it was tracked"
         time.sleep(0.2)
     return proc
+
+
+def _read(path: Path) -> Any:
+    with contextlib.suppress(OSError, ValueError):
+        return json.loads(path.read_text())
+    return None
+
+
+def _kill_recorder(record: dict[str, Any]) -> None:
+    """SIGKILL the recording process a run folder's ``tracking.json`` names (if it still is that process)."""
+    me = this_process()
+    proc = {"host": me["host"], "pid": record["recorder_pid"], "pid_started": record["recorder_pid_started"]}
+    if process_alive(proc):
+        os.kill(int(record["recorder_pid"]), signal.SIGKILL)
+    deadline = time.monotonic() + 30
+    while process_alive(proc) and time.monotonic() < deadline:  # not our child: init reaps it
+        time.sleep(0.1)
+    assert not process_alive(proc)
 
 
 def _wait_status(uri: str, want: str) -> Any:
@@ -220,6 +286,37 @@ def test_a_killed_process_leaves_a_killed_run(tmp_path: Path) -> None:
     proc.communicate(timeout=60)
     run = _wait_status(uri, "KILLED")
     assert run.info.status == "KILLED" and "without reporting" in run.data.tags["error"]
+
+
+def test_a_run_whose_processes_are_both_gone_is_killed_by_the_next_run(tmp_path: Path) -> None:
+    uri = store(tmp_path / "mlflow.db")
+    proc = _start_pipeline(tmp_path, *SLOW_RUN, f"tracking.uri={uri}", f"hydra.run.dir={tmp_path / 'run'}",
+                           session=True)
+    os.killpg(proc.pid, signal.SIGKILL)  # the run's whole process group ...
+    proc.communicate(timeout=60)
+    record = json.loads((tmp_path / "run" / RECORD).read_text())
+    _kill_recorder(record)  # ... and its recorder (in a session of its own): nothing is left to close the run
+    (dead,) = runs_of(uri)
+    assert dead.info.status == "RUNNING"
+    c = client(uri)
+    me, exp_id = this_process(), dead.info.experiment_id
+    gone = {"pid": dead.data.tags["pid"], "pid_started": dead.data.tags["pid_started"],
+            "recorder_pid": record["recorder_pid"], "recorder_pid_started": str(record["recorder_pid_started"])}
+    elsewhere = c.create_run(exp_id, run_name="elsewhere", tags={**gone, "host": "elsewhere.invalid"}).info.run_id
+    alive = c.create_run(exp_id, run_name="alive", tags={**gone, "host": me["host"], "pid": str(me["pid"]),
+                                                         "pid_started": str(me["pid_started"])}).info.run_id
+    pipeline(*TINY, "stages=[generate]", f"tracking.uri={uri}", f"hydra.run.dir={tmp_path / 'next'}")
+    deadline = time.monotonic() + 120
+    while (run := c.get_run(dead.info.run_id)).info.status == "RUNNING" and time.monotonic() < deadline:
+        time.sleep(0.5)  # the next run's recorder closes it, maybe after that run has ended
+    assert run.info.status == "KILLED" and run.data.tags["status"] == "interrupted"
+    assert "are gone from" in run.data.tags["error"] and "killed" in run.data.tags["error"]
+    status = json.loads((tmp_path / "run" / "status.json").read_text())
+    assert run.info.end_time >= run.info.start_time == pytest.approx(_epoch_s(status["started"]) * 1000, abs=1000)
+    assert run.info.end_time <= (tmp_path / "run" / "run.log").stat().st_mtime * 1000 + 1
+    assert json.loads((tmp_path / "run" / RECORD).read_text())["status"] == "KILLED"
+    # another host's run, and a run one of whose processes still runs (this one), are left alone
+    assert c.get_run(elsewhere).info.status == "RUNNING" and c.get_run(alive).info.status == "RUNNING"
 
 
 # --- sweeps -----------------------------------------------------------------------------------
@@ -301,6 +398,13 @@ def server(local_run: tuple[str, Path], tmp_path: Path) -> Iterator[str]:
 
     db = tmp_path / "served.db"
     shutil.copy(local_run[0].removeprefix("sqlite:///"), db)
+    with serve(db, tmp_path) as (url, _):
+        yield url
+
+
+@contextlib.contextmanager
+def serve(db: Path, tmp_path: Path) -> Iterator[tuple[str, subprocess.Popen[Any]]]:
+    """``mlflow server`` on 127.0.0.1 over the store ``db``, artifacts in ``tmp_path/served``; stopped at the end."""
     port = _free_port()
     mlflow_cli = Path(sys.executable).with_name("mlflow")
     with (tmp_path / "server.log").open("w") as err:
@@ -322,7 +426,7 @@ def server(local_run: tuple[str, Path], tmp_path: Path) -> Iterator[str]:
                 pass
             assert time.monotonic() < deadline, "the MLflow server did not answer within 180 s"
             time.sleep(0.5)
-        yield url
+        yield url, proc
     finally:
         stop(proc)
 
@@ -375,27 +479,121 @@ def test_a_server_finds_the_runs_through_its_rest_api(server: str, local_run: tu
     assert report == (local_run[1] / "report.md").read_bytes()
 
 
-@pytest.mark.slow  # a second server start; the REST test above covers the server on a local store
-def test_make_ui_serves_the_configured_store(local_run: tuple[str, Path], tmp_path: Path) -> None:
+@pytest.mark.slow  # a second server start (about a minute here)
+def test_a_server_that_goes_away_leaves_a_record_said_to_be_incomplete(tmp_path: Path) -> None:
+    with serve(tmp_path / "served.db", tmp_path) as (url, srv):
+        proc = _start_pipeline(tmp_path, *TINY, "stages=[generate,tune]", "ga.generations=3", f"tracking.uri={url}",
+                               f"hydra.run.dir={tmp_path / 'run'}", output=subprocess.PIPE)
+        stop(srv)  # the server goes away while the run computes
+        assert proc.poll() is None, "the run ended before the server was stopped"
+    out, _ = proc.communicate(timeout=600)
+    record = json.loads((tmp_path / "run" / RECORD).read_text())
+    if "recorder_pid" in record:
+        _kill_recorder(record)  # it would retry for minutes
+    assert proc.returncode == 0, out[-3000:]
+    said = " ".join(out.split())  # the console wraps long lines
+    assert "the MLflow record of this run is incomplete" in said and "(FINISHED)" not in said, out[-3000:]
+    (line,) = [x for x in (tmp_path / "run" / "run.log").read_text().splitlines() if "pipeline.tracking" in x]
+    assert line.endswith(f"tracking: the MLflow record of this run is incomplete: the server {url} does not answer "
+                         f"([Errno 111] Connection refused); everything is in the run folder {tmp_path / 'run'} "
+                         "(details: tracking.log there)")
+
+
+def _planted_stale_run(uri: str) -> str:
+    """A RUNNING run in the store whose two processes (a Python that has ended) are gone from this host."""
+    import psutil
+
+    done = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"], stdin=subprocess.PIPE)
+    started = str(psutil.Process(done.pid).create_time())
+    done.communicate(b"")
+    gone = {"pid": str(done.pid), "pid_started": started}
+    c = client(uri)
+    exp = c.get_experiment_by_name("mcan")
+    tags = {**gone, "recorder_pid": gone["pid"], "recorder_pid_started": started, "host": this_process()["host"],
+            "status": "running"}
+    return str(c.create_run(exp.experiment_id, run_name="planted", tags=tags).info.run_id)
+
+
+@contextlib.contextmanager
+def make_ui(db: Path, tmp_path: Path) -> Iterator[tuple[str, subprocess.Popen[str]]]:
+    """``make ui`` on the store ``db`` on a free port: its base URL and process (its first line unread)."""
     port = _free_port()
     with (tmp_path / "ui.log").open("w") as err:
         proc = subprocess.Popen([sys.executable, "-m", "pipeline.mlflow_store", "ui", "--port", str(port),
-                                 f"tracking.uri={local_run[0]}"], cwd=ROOT, stdout=subprocess.PIPE, stderr=err,
+                                 f"tracking.uri={store(db)}"], cwd=ROOT, stdout=subprocess.PIPE, stderr=err,
                                 text=True, start_new_session=True)
-    url = f"http://127.0.0.1:{port}"
     try:
-        assert proc.stdout is not None and f"{url}/" in proc.stdout.readline()
-        deadline = time.monotonic() + 180
-        while True:
-            assert proc.poll() is None, (tmp_path / "ui.log").read_text()[-3000:]
-            try:
-                found = rest(url, "/api/2.0/mlflow/runs/search", {"experiment_ids": ["1"]})
-                break
-            except OSError:
-                assert time.monotonic() < deadline, "the UI did not answer within 180 s"
-                time.sleep(0.5)
-        offline = json.loads((local_run[1] / RECORD).read_text())["run_id"]
-        assert any(r["info"]["run_id"] == offline and r["info"]["status"] == "FINISHED" for r in found["runs"])
-        assert b"<html" in rest(url, "/")
+        yield f"http://127.0.0.1:{port}", proc
     finally:
         stop(proc)
+
+
+def _answers(url: str, proc: subprocess.Popen[str], log: Path) -> None:
+    deadline = time.monotonic() + 180
+    while True:
+        assert proc.poll() is None, log.read_text()[-3000:]
+        try:
+            rest(url, "/health")
+            return
+        except OSError:
+            assert time.monotonic() < deadline, "the UI did not answer within 180 s"
+            time.sleep(0.5)
+
+
+@pytest.mark.slow  # a second server start; the REST test above covers the server on a local store
+def test_make_ui_serves_the_configured_store(local_run: tuple[str, Path], tmp_path: Path) -> None:
+    import shutil
+
+    db = tmp_path / "ui.db"
+    shutil.copy(local_run[0].removeprefix("sqlite:///"), db)
+    planted = _planted_stale_run(store(db))
+    with make_ui(db, tmp_path) as (url, proc):
+        assert proc.stdout is not None
+        assert f"{url}/#/experiments/1/runs?workflowType=machine_learning (Ctrl-C" in proc.stdout.readline()
+        assert proc.stdout.readline() == "closed as KILLED, their processes gone from this host: planted\n"
+        _answers(url, proc, tmp_path / "ui.log")
+        found = rest(url, "/api/2.0/mlflow/runs/search", {"experiment_ids": ["1"]})
+        offline = json.loads((local_run[1] / RECORD).read_text())["run_id"]
+        assert any(r["info"]["run_id"] == offline and r["info"]["status"] == "FINISHED" for r in found["runs"])
+        assert any(r["info"]["run_id"] == planted and r["info"]["status"] == "KILLED" for r in found["runs"])
+        assert b"<html" in rest(url, "/")
+
+
+@pytest.mark.slow  # a server start and a browser
+def test_the_ui_opens_on_the_runs_table_and_shows_the_report_figures(local_run: tuple[str, Path],
+                                                                     tmp_path: Path) -> None:
+    """In headless Chromium with a fresh profile (the UI's own default, its GenAI view)."""
+    import shutil
+
+    sync_api = pytest.importorskip("playwright.sync_api")
+    browser = next(filter(None, map(shutil.which, ("chromium", "chromium-headless-shell", "google-chrome"))), None)
+    if browser is None:
+        pytest.skip("no Chromium")
+    db = tmp_path / "ui.db"
+    shutil.copy(local_run[0].removeprefix("sqlite:///"), db)
+    record = json.loads((local_run[1] / RECORD).read_text())
+    n_figures = (local_run[1] / "report.md").read_text().count("![")
+    with make_ui(db, tmp_path) as (url, proc), sync_api.sync_playwright() as pw:
+        assert proc.stdout is not None
+        printed = proc.stdout.readline().split(": ", 1)[1].split(" (Ctrl-C")[0]
+        _answers(url, proc, tmp_path / "ui.log")
+        chrome = pw.chromium.launch(executable_path=browser, headless=True)
+        try:
+            page = chrome.new_context().new_page()
+            page.goto(printed)
+            page.get_by_role("columnheader", name="Run Name").first.wait_for(timeout=120_000)  # the runs table
+            page.get_by_role("link", name=local_run[1].name, exact=True).wait_for(timeout=60_000)  # with the run
+            assert "/#/experiments/1/runs?" in page.url and "workflowType=machine_learning" in page.url
+            page.goto(f"{url}/#/experiments/1/runs/{record['run_id']}/artifacts/report.html?workflowType=machine_learning")
+            figures = page.frame_locator("iframe").locator("img")  # the report has a frame of its own
+            figures.first.wait_for(timeout=120_000)
+            deadline = time.monotonic() + 60
+            while True:  # drawn from their data: URIs
+                widths = figures.evaluate_all("els => els.map(e => e.complete ? e.naturalWidth : 0)")
+                if (len(widths) == n_figures and all(widths)) or time.monotonic() > deadline:
+                    break
+                time.sleep(0.5)
+            page.screenshot(path=str(tmp_path / "report.png"))
+            assert len(widths) == n_figures > 0 and all(widths), f"{widths}; see {tmp_path / 'report.png'}"
+        finally:
+            chrome.close()
