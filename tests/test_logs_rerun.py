@@ -169,8 +169,9 @@ def test_one_recording_per_run_model_and_drive(tracker: Tracker, drive: Drive, t
     ids = []
     for model, run in (("multi", "a"), ("single", "a"), ("multi", "b")):
         _run(tracker, drive, tmp_path / run / model, Capture(), level="light", model=model)
-        (rec,) = RrdReader(str(tmp_path / run / model / "run.rrd")).recordings()
-        assert rec.application_id == "mcan"
+        reader = RrdReader(str(tmp_path / run / model / "run.rrd"))
+        (rec,), (layout,) = reader.recordings(), reader.blueprints()
+        assert rec.application_id == layout.application_id == f"mcan_{model}"  # a layout per model, side by side
         ids.append(rec.recording_id)
     assert len(set(ids)) == 3 and ids[0].startswith("multi:synthetic/1:")
 

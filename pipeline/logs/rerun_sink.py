@@ -83,6 +83,13 @@ __doc__ = (__doc__ or "").replace("|RERUN_VERSION|", RERUN_VERSION)
 
 #: Application id of the recordings (and of their default layout).
 APPLICATION_ID = "mcan"
+
+
+def application_id(model: str) -> str:
+    """Rerun application id of ``model``'s recordings (``mcan_multi``, ``mcan_single``): Rerun keeps
+    one layout per application, so each model's recordings open with their own layout side by side."""
+    safe = "".join(c if c.isalnum() or c in "_-" else "_" for c in model)
+    return f"{APPLICATION_ID}_{safe}" if safe else APPLICATION_ID
 #: Colours readable on Rerun's dark theme.
 COLORS = {"truth": [110, 200, 255], "estimate": [255, 140, 30], "outline": [150, 150, 150],
           "switch": [255, 220, 60], "wrap": [235, 80, 200], "heading_error": [240, 90, 90]}
@@ -152,7 +159,7 @@ def world_transform(meta: RunMeta, extent: tuple[float, float, float, float]) ->
 
 def _layout_key(meta: RunMeta) -> tuple[Any, ...]:
     """What the default layout depends on (the same for every drive of a model)."""
-    return meta.settings.snapshots, meta.size, tuple(meta.scales), round(_range(meta), 12)
+    return meta.model, meta.settings.snapshots, meta.size, tuple(meta.scales), round(_range(meta), 12)
 
 
 _LAYOUTS: dict[tuple[Any, ...], bytes] = {}
@@ -165,7 +172,7 @@ def layout_file(meta: RunMeta) -> bytes:
     if key not in _LAYOUTS:
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "layout.rbl"
-            blueprint(meta).save(APPLICATION_ID, path)
+            blueprint(meta).save(application_id(meta.model), path)
             _LAYOUTS[key] = path.read_bytes()
     return _LAYOUTS[key]
 
@@ -261,7 +268,7 @@ class RerunSink:
         ox, oy = meta.origin
         tx, ty = drive.x - ox, drive.y - oy
         extent = (float(tx.min()), float(tx.max()), float(ty.min()), float(ty.max()))
-        rec = rr.RecordingStream(APPLICATION_ID, recording_id=meta.recording_id)
+        rec = rr.RecordingStream(application_id(meta.model), recording_id=meta.recording_id)
         self._rec = rec
         rec.save(self.path)
         rec.log_file_from_contents(file_path="layout.rbl", file_contents=layout_file(meta))  # the default layout
