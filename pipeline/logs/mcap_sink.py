@@ -63,7 +63,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from mcan.drive import Drive
 from mcan.tracker import TrackResult
 from pipeline.logs import pb
-from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status, wraps_edge
+from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status, heading_deg, wraps_edge
 
 __all__ = ["FRAMES", "JSON_SCHEMAS", "TOPICS", "McapSink", "decode_activity_block", "decode_step_block"]
 
@@ -87,8 +87,8 @@ JSON_SCHEMAS = {
     "/metrics": _obj("mcan.Metrics", "Tracking quality at one step (every viewer_every steps).", {
         "step": ("integer", "steps completed"),
         "error_m": ("number", "|estimate - ground truth| (m)"),
-        "heading_deg": ("number", "estimated heading, counter-clockwise from east (deg)"),
-        "true_heading_deg": ("number", "ground-truth heading (deg)"),
+        "heading_deg": ("number", "estimated heading, counter-clockwise from east, wrapped to [-180, 180) (deg)"),
+        "true_heading_deg": ("number", "ground-truth heading, wrapped to [-180, 180) (deg)"),
         "heading_error_deg": ("number", "estimate - truth, wrapped to (-180, 180] (deg)"),
         "scale_index": ("integer", "sheet that moved during the step (-1 at step 0)"),
         "scale_m": ("number", "its scale (m/neuron; 0 at step 0)"),
@@ -288,7 +288,8 @@ class McapSink:
             self._add("/tf", t, tf.SerializeToString())
             moved = sc >= 0
             self._add("/metrics", t, dumps({
-                "step": step, "error_m": err, "heading_deg": eh * deg, "true_heading_deg": th * deg,
+                "step": step, "error_m": err, "heading_deg": float(heading_deg(eh)),
+                "true_heading_deg": float(heading_deg(th)),
                 "heading_error_deg": herr * deg, "scale_index": sc, "scale_m": meta.scales[sc] if moved else 0.0,
                 "v": v if moved else 0.0, "w": w if moved else 0.0}).encode())
             if lonlat is not None:

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from mcan.drive import Drive
 from mcan.tracker import Tracker, TrackResult
@@ -30,6 +30,7 @@ __all__ = [
     "build_meta",
     "config_hash",
     "error_status",
+    "heading_deg",
     "package_versions",
     "place",
     "wraps_edge",
@@ -127,6 +128,12 @@ class Snapshot:
     def full(self, k: int) -> NDArray[np.float32]:
         """Sheet ``k`` as an ``N x N`` array."""
         return place(self.crops[k], self.size)
+
+
+def heading_deg(rad: ArrayLike) -> NDArray[np.float64]:
+    """Headings (rad, counter-clockwise from east, unwrapped) as both log files show them: degrees
+    wrapped to [-180, 180)."""
+    return np.asarray(np.mod(np.degrees(np.asarray(rad, dtype=np.float64)) + 180.0, 360.0) - 180.0)
 
 
 def wraps_edge(crop: tuple[int, int, NDArray[Any]], size: int) -> bool:

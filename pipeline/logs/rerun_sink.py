@@ -59,7 +59,7 @@ from rerun.chunk import Chunk
 from mcan.drive import Drive
 from mcan.tracker import TrackResult
 from pipeline.logs import rerun_columns as rc
-from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status
+from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status, heading_deg
 
 __all__ = ["COLORS", "FLIP", "RERUN_VERSION", "RerunSink", "blueprint", "check_rerun_version", "run_document"]
 
@@ -347,7 +347,7 @@ class RerunSink:
         pos = np.column_stack((b.true_x, b.true_y, b.est_x, b.est_y)).reshape(-1, 2)  # truth, estimate per step
         self._put("/world/view/position", idx, rc.column(_D["positions"], rc.vectors(pos), np.full(len(b), 2)))
         moved = b.scale_index >= 0
-        heading = np.mod(np.column_stack((b.est_heading, b.true_heading)) * deg + 180.0, 360.0) - 180.0
+        heading = heading_deg(np.column_stack((b.est_heading, b.true_heading)))
         values = np.column_stack((b.error, heading, b.heading_error * deg,
                                   np.where(moved, b.scale_index, np.nan), b.v, b.w))
         self._put("/series", idx, rc.column(_D["scalars"], rc.scalars(values), np.full(len(b), len(SERIES))))
