@@ -187,6 +187,8 @@ def test_full_run_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, com
     assert by_topic["/tf"].name == "foxglove.FrameTransforms" and by_topic["/hd_ring"].name == "foxglove.SceneUpdate"
     met = [m for _, m in msgs["/metrics"]]
     assert met[1]["step"] == VIEW and met[1]["scale_m"] == tracker.config.scales[met[1]["scale_index"]]
+    for m in met:  # one heading convention in both files: degrees wrapped to [-180, 180), as the .rrd series
+        assert -180.0 <= m["heading_deg"] < 180.0 and -180.0 <= m["true_heading_deg"] < 180.0
     ev = [m for _, m in msgs["/events"]]
     assert {e["kind"] for e in ev} == {"scale", "wrap"}
 
@@ -309,3 +311,11 @@ def test_snapshots_equal_the_old_cut(tracker: Tracker, drive: Drive, tmp_path: P
         for k in range(4):
             np.testing.assert_array_equal(snap.full(k), tracker.sheet_activity[k].astype(np.float32))
     assert edge > 0  # some bump crossed its sheet's edge (a window cut on the torus)
+
+
+def test_headings_are_wrapped_degrees_in_both_files() -> None:
+    from pipeline.logs.records import heading_deg
+
+    rad = np.array([0.0, np.pi / 2, np.pi, -np.pi, 3 * np.pi, -2.5 * np.pi, 15.8])  # 15.8 rad = 905 deg
+    np.testing.assert_allclose(heading_deg(rad), [0.0, 90.0, -180.0, -180.0, -180.0, -90.0, np.degrees(15.8) - 1080.0],
+                               atol=1e-9)
