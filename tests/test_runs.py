@@ -407,7 +407,10 @@ def test_ctrl_c_of_an_optuna_sweep_settles_every_trial_from_its_job(tmp_path: Pa
     assert "ok" in summary.status.tolist()
     by_job = dict(zip(summary.job, summary.status, strict=True))
     assert not [t for t in study.trials if t.state == optuna.trial.TrialState.RUNNING]  # none left running
-    for t in study.trials[: len(by_job)]:  # trial k ran as job k: Optuna and the summary agree
+    for t in study.trials:  # trial k ran as job k: Optuna and the summary agree
+        if t.number not in by_job:  # asked for, but stopped before its job started
+            assert t.state == optuna.trial.TrialState.FAIL, (t.number, t.state)
+            continue
         ok = by_job[t.number] == "ok"
         assert (t.state == optuna.trial.TrialState.COMPLETE) == ok, (t.number, t.state, by_job)
         if ok:
