@@ -516,9 +516,12 @@ def _wrap_count(prev: float, new: float, n: int, heading: float, axis: int, unwr
 
 @numba.njit(cache=True)
 def _select(v: float, scales: FloatArray) -> int:
-    """Their ``scale_selection``: the smallest scale ``>= v``, else the largest."""
+    """Their ``scale_selection``: the smallest scale ``>= |v|``, else the largest.
+
+    Their drives never reverse; for signed odometry the magnitude selects the sheet and the
+    sign moves its bump backwards (identical to theirs for ``v >= 0``)."""
     for j in range(scales.size):
-        if v <= scales[j]:
+        if abs(v) <= scales[j]:
             return j
     return scales.size - 1
 
@@ -701,7 +704,8 @@ class AuthorsTracker:
                           int(out["scale"][last]))
 
     def step(self, v: float, w: float) -> Pose:
-        """Feed one odometry sample (``v`` m/step >= 0, ``w`` rad/step); returns the new estimate."""
+        """Feed one odometry sample (``v`` m/step, negative while reversing; ``w`` rad/step); returns the
+        new estimate."""
         va, wa = validate_velocities([v], [w], what=f"reference tracker step {self._t}")
         self._advance(va, wa, _buffers(1, self._m), 0)
         return self._pose

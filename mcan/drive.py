@@ -48,15 +48,16 @@ def validate_velocities(v: ArrayLike, w: ArrayLike, *, what: str = "drive") -> t
     Parameters
     ----------
     v, w:
-        Linear speed (m/step, >= 0) and heading change (rad/step), one value per step.
+        Signed forward distance (m/step; negative while reversing, moving backwards along the
+        heading) and heading change (rad/step), one value per step.
     what:
         Name of the drive, used in error messages.
 
     Raises
     ------
     TrajectoryError
-        If the arrays are empty, not one-dimensional, of different lengths, contain NaN or
-        infinite values, or ``v`` is negative anywhere. The message names the first bad step.
+        If the arrays are empty, not one-dimensional, of different lengths, or contain NaN or
+        infinite values. The message names the first bad step.
     """
     va = np.asarray(v, dtype=np.float64)
     wa = np.asarray(w, dtype=np.float64)
@@ -70,9 +71,6 @@ def validate_velocities(v: ArrayLike, w: ArrayLike, *, what: str = "drive") -> t
         bad = np.flatnonzero(~np.isfinite(arr))
         if bad.size:
             raise TrajectoryError(f"{what}: {name}[{bad[0]}] = {arr[bad[0]]} is not finite (step {bad[0]})")
-    neg = np.flatnonzero(va < 0)
-    if neg.size:
-        raise TrajectoryError(f"{what}: v[{neg[0]}] = {va[neg[0]]} is negative (step {neg[0]}); speeds must be >= 0")
     return va, wa
 
 
@@ -89,7 +87,7 @@ def integrate(
     Parameters
     ----------
     v:
-        Linear speed per step (m/step), shape ``(T,)``.
+        Signed forward distance per step (m/step, negative while reversing), shape ``(T,)``.
     w:
         Heading change per step (rad/step), shape ``(T,)``.
     x0, y0, heading0:
@@ -115,7 +113,9 @@ class Drive:
     Attributes
     ----------
     v:
-        Linear speed per step (m/step), shape ``(T,)``.
+        Signed forward distance per step (m/step), shape ``(T,)``: negative while the vehicle
+        reverses (it moves backwards along its heading, which keeps pointing where the body
+        points).
     w:
         Heading change per step (rad/step), shape ``(T,)``.
     x, y:
@@ -185,8 +185,8 @@ class Drive:
 
     @property
     def distance(self) -> float:
-        """Distance travelled (m): the sum of the per-step speeds."""
-        return float(self.v.sum())
+        """Distance travelled (m): the sum of the per-step distances, reversing included."""
+        return float(np.abs(self.v).sum())
 
     @property
     def xy(self) -> FloatArray:

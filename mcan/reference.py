@@ -48,7 +48,8 @@ def run_reference(tracker: Tracker, v: ArrayLike, w: ArrayLike) -> TrackResult:
         acc += dh * 2 * math.pi / n_ring
         ring_pos = new_ring
         heading = h0 + acc
-        k = int(np.searchsorted(scales, va[t], side="left")) if va[t] <= scales[-1] else scales.size - 1
+        speed = abs(va[t])
+        k = int(np.searchsorted(scales, speed, side="left")) if speed <= scales[-1] else scales.size - 1
         d = va[t] / scales[k]
         cx = float(sheet_inv(d * math.cos(heading))) / cfg.sheet.iterations
         cy = float(sheet_inv(d * math.sin(heading))) / cfg.sheet.iterations

@@ -5,8 +5,11 @@ Per time step, with odometry ``v`` (m/step) and ``w`` (rad/step):
 1. **Head direction** (III-C): the 360-neuron ring is shifted by ``w`` (in neurons,
    ``w * n / 2 pi``) and its heading decoded by circular mean.
 2. **Scale selection** (III-B): the step goes to the sheet with the smallest scale ``s`` (m per
-   neuron) such that ``v <= s``, or the largest sheet if ``v`` exceeds every scale. Only that
-   sheet moves, by ``v / s`` neurons along the decoded heading; the others hold still.
+   neuron) such that ``|v| <= s``, or the largest sheet if ``|v|`` exceeds every scale. Only that
+   sheet moves, by ``v / s`` neurons along the decoded heading; the others hold still. A
+   reversing vehicle (``v < 0``, signed odometry) moves the bump backwards along the heading:
+   the paper's velocity input (eq. 3) is a signed shift, so reversing needs no half turn, and
+   the decoded heading stays the body's heading.
 3. **Decoding and wraparound buffers**: the moved sheet's bump position is decoded per axis by
    circular mean (eq. 8). The wraparound buffer of each sheet and axis counts edge crossings by
    unwrapping the decoded motion (a jump of more than ``N / 2`` neurons is a wrap), so the
@@ -353,10 +356,10 @@ def _run_steps(
         # 2. scale selection
         k = m - 1
         for j in range(m):
-            if v[t] <= scales[j]:
+            if abs(v[t]) <= scales[j]:
                 k = j
                 break
-        # 3. move the selected sheet along the decoded heading
+        # 3. move the selected sheet along the decoded heading (backwards when v < 0)
         d = v[t] / scales[k]
         cx = _compensate(d * math.cos(heading), tab_d, tab_c) / iters
         cy = _compensate(d * math.sin(heading), tab_d, tab_c) / iters
@@ -414,7 +417,7 @@ class Tracker:
 
     Operating envelope
     ------------------
-    The tracker accepts speeds ``0 <= v <= speed_limit`` and turns ``|w| <= turn_limit``
+    The tracker accepts signed speeds ``|v| <= speed_limit`` and turns ``|w| <= turn_limit``
     (:meth:`check_input`; :meth:`step` and :meth:`run` refuse anything else). ``turn_limit``
     is ``max_turn``: a ring that cannot follow it is refused when built. ``speed_limit`` is
     ``max_speed`` unless the measured motion gain shows that the largest sheet follows less
@@ -541,16 +544,16 @@ class Tracker:
         TrajectoryError
             For malformed input (see :func:`mcan.drive.validate_velocities`).
         InputRangeError
-            At the first step with ``v > speed_limit`` or ``|w| > turn_limit``, naming the
+            At the first step with ``|v| > speed_limit`` or ``|w| > turn_limit``, naming the
             step, the value and the range.
         """
         va, wa = validate_velocities(v, w, what=what)
-        fast = np.flatnonzero(va > self.speed_limit)
+        fast = np.flatnonzero(np.abs(va) > self.speed_limit)
         if fast.size:
             i = int(fast[0])
             raise InputRangeError(
                 f"{what}: step {first_step + i}: v = {va[i]:.6g} m/step is outside the tracker's speed range "
-                f"[0, {self.speed_limit:.6g}] m/step ({self.envelope_note[0]})"
+                f"[-{self.speed_limit:.6g}, {self.speed_limit:.6g}] m/step ({self.envelope_note[0]})"
             )
         sharp = np.flatnonzero(np.abs(wa) > self.turn_limit)
         if sharp.size:
@@ -651,7 +654,8 @@ class Tracker:
         }
 
     def step(self, v: float, w: float) -> Pose:
-        """Feed one odometry sample (``v`` m/step >= 0, ``w`` rad/step) and return the new estimate."""
+        """Feed one odometry sample (``v`` m/step, negative while reversing; ``w`` rad/step) and return
+        the new estimate."""
         va, wa = self.check_input([v], [w], what="tracker step", first_step=self._t)
         out = self._buffers(1, self._m)
         self._advance(va, wa, out, 0)

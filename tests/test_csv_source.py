@@ -65,17 +65,43 @@ def test_next_rule_is_exact_for_interval_means() -> None:
     np.testing.assert_allclose(w, exact_w, atol=1e-12)
 
 
-def test_reversing_becomes_half_turns_that_integrate_to_the_motion() -> None:
+def test_reversing_is_a_signed_speed_that_integrates_to_the_motion() -> None:
     t = np.arange(7.0)
     speed = np.array([1.0, 1.0, -1.0, -1.0, 0.0, 1.0, 1.0])
     rate = np.array([0.0, 0.1, 0.1, 0.0, 0.0, 0.0, 0.0])
     v, w, n_rev = steps_from_twist(t, speed, rate, rule="previous")
-    assert np.all(v >= 0) and n_rev == 3  # two reversing steps and the standstill after them
-    x, y, _ = integrate(v, w)
+    np.testing.assert_allclose(v, speed[:-1])  # backwards is v < 0, not a half turn
+    np.testing.assert_allclose(w, rate[:-1])  # the heading is the body's throughout
+    assert n_rev == 2
+    x, y, h = integrate(v, w)
     d = speed[:-1]
     yaw = np.concatenate(([0.0], np.cumsum(rate[:-1])))
+    np.testing.assert_allclose(h, yaw, atol=1e-12)
     np.testing.assert_allclose(x[1:], np.cumsum(d * np.cos(yaw[1:])), atol=1e-12)
     np.testing.assert_allclose(y[1:], np.cumsum(d * np.sin(yaw[1:])), atol=1e-12)
+
+
+def test_encoder_jitter_below_zero_is_a_tiny_step_back_not_a_turn() -> None:
+    t = np.arange(0.0, 5.0, 0.1)
+    speed = np.where(np.arange(t.size) % 7 == 3, -0.0015, 0.0)  # a robot at rest, its encoder jittering
+    v, w, n_rev = steps_from_twist(t, speed, np.zeros(t.size), rule="next")
+    assert n_rev > 0 and np.all(w == 0.0) and np.abs(v).max() <= 0.0015 * 0.1 + 1e-15
+
+
+def test_pose_differences_with_body_yaw_sign_reversing_steps() -> None:
+    # facing +x (yaw 0) throughout: forwards 2 m, back 1.5 m, forwards 1 m
+    x = np.array([0.0, 1.0, 2.0, 1.25, 0.5, 1.5])
+    y = np.zeros(6)
+    yaw = np.zeros(6)
+    v, w, h = steps_from_positions(x, y, heading0=0.0, yaw=yaw)
+    np.testing.assert_allclose(v, [1.0, 1.0, -0.75, -0.75, 1.0])
+    np.testing.assert_allclose(w, 0.0, atol=1e-12)
+    np.testing.assert_allclose(h, 0.0, atol=1e-12)
+    xi, yi, _ = integrate(v, w, heading0=0.0)
+    np.testing.assert_allclose(np.column_stack((xi, yi)), np.column_stack((x, y)), atol=1e-12)
+    # without the yaw the direction of motion is the heading (KITTI): a half turn, v >= 0
+    v2, w2, _ = steps_from_positions(x, y, heading0=0.0)
+    assert np.all(v2 >= 0) and abs(abs(w2[2]) - np.pi) < 1e-12
 
 
 def test_pose_differences_start_from_the_given_heading() -> None:

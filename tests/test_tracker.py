@@ -12,7 +12,7 @@ from mcan.drive import integrate, wrap_angle
 from mcan.errors import ConfigError, TrajectoryError
 from mcan.network import decode_axis
 from mcan.params import NetworkParams
-from mcan.tracker import Tracker, TrackerConfig
+from mcan.tracker import InputRangeError, Tracker, TrackerConfig
 
 
 @pytest.fixture(scope="module")
@@ -111,12 +111,42 @@ def test_scale_selection_rule() -> None:
     assert res.scale_index.tolist() == [0, 0, 1, 1, 2, 2, 3, 3, 3]
 
 
+def test_reversing_moves_the_bump_backwards_along_the_body_heading(multi: Tracker) -> None:
+    # forwards 60 m with a gentle left turn, back 30 m, forwards 40 m; encoder jitter at rest
+    v = np.concatenate((np.full(60, 1.0), np.full(40, -0.75), np.zeros(20), np.full(40, 1.0)))
+    v[100:120:3] = -0.00015
+    w = np.concatenate((np.full(60, 0.01), np.full(40, -0.005), np.zeros(20), np.zeros(40)))
+    multi.reset(x0=3.0, y0=-1.0, heading0=0.4)
+    res = multi.run(v, w)
+    x, y, h = integrate(v, w, x0=3.0, y0=-1.0, heading0=0.4)
+    err = np.hypot(res.x - x, res.y - y)
+    # as close as the same drive all forwards, and within 0.2 % of the 130 m driven
+    multi.reset(x0=3.0, y0=-1.0, heading0=0.4)
+    fwd = multi.run(np.abs(v), w)
+    xf, yf, _ = integrate(np.abs(v), w, x0=3.0, y0=-1.0, heading0=0.4)
+    assert err.max() <= 1.2 * np.hypot(fwd.x - xf, fwd.y - yf).max()
+    assert err.max() < 0.002 * np.abs(v).sum()
+    # the estimate's heading is the body's: continuous, never half a turn off while reversing
+    np.testing.assert_allclose(res.heading, h, atol=np.radians(0.5))
+    assert np.abs(np.diff(res.heading)).max() < 0.02
+    # it really went back: 30 m backwards along the heading
+    back = (res.x[100] - res.x[60]) * np.cos(h[80]) + (res.y[100] - res.y[60]) * np.sin(h[80])
+    assert back == pytest.approx(-30.0, abs=0.1)
+
+
+def test_speed_limits_are_symmetric() -> None:
+    tr = Tracker(TrackerConfig(scales=(1.0,), size=32))
+    limit = tr.speed_limit
+    tr.check_input([-0.99 * limit, 0.99 * limit], [0.0, 0.0])
+    with pytest.raises(InputRangeError, match=r"step 1: v = -.*outside the tracker's speed range \[-"):
+        tr.check_input([0.5, -1.01 * limit], [0.0, 0.0])
+
+
 @pytest.mark.parametrize(
     ("v", "w", "match"),
     [
         ([1.0, float("nan")], [0.0, 0.0], r"v\[1\].*not finite"),
         ([1.0, 1.0], [0.0, float("inf")], r"w\[1\].*not finite"),
-        ([1.0, -0.5], [0.0, 0.0], r"v\[1\].*negative"),
         ([1.0, 1.0, 1.0], [0.0, 0.0], "3 steps but w has 2"),
         ([], [], "empty"),
     ],
@@ -150,6 +180,7 @@ def test_compiled_tracker_equals_numpy_reference(config: TrackerConfig) -> None:
 
     rng = np.random.default_rng(6)
     v, w = rng.uniform(0, 20, 120), rng.uniform(-0.4, 0.4, 120)
+    v[40:60] *= -1  # reversing
     tr = Tracker(config, x0=5.0, y0=-2.0, heading0=0.3)
     ref = run_reference(tr, v, w)
     fast = tr.run(v, w)

@@ -30,11 +30,12 @@ standing still), ``w_k`` is the change of that heading wrapped to (-pi, pi].
 
 Reversing
 ---------
-The tracker moves along its heading only (``v >= 0``). A step with a negative forward
-displacement ``d_k < 0`` is fed as a half turn: the tracker's heading is the body heading plus
-``pi`` for as long as the robot reverses, ``v_k = |d_k|``, and the half turn is undone by the
-first forward step. The canonical integrator then reproduces the reversing motion exactly
-(``|d| cos(yaw + pi) = d cos(yaw)``). Pose differences produce the same half turns on their own.
+``v`` is signed: a step with a negative forward displacement (the robot reversing) is fed as
+``v_k < 0``, and the tracker moves its bump backwards along the heading, which stays the body
+heading. A tiny negative speed (encoder jitter of a few mm/s) is then a tiny step backwards,
+never a turn. From positions alone the body heading is unknown and the KITTI convention (the
+direction of motion) holds; given the body yaw of each pose, :func:`steps_from_positions`
+signs each step by the body's facing, so reversing is reversing there too.
 """
 
 from __future__ import annotations
@@ -147,8 +148,8 @@ def steps_from_twist(t: ArrayLike, speed: ArrayLike, yaw_rate: ArrayLike, *, rul
     Returns
     -------
     v, w, n_reversing:
-        ``v`` (m/step, >= 0) and ``w`` (rad/step, wrapped to (-pi, pi]), shape ``(N,)``, and the
-        number of reversing steps, which are fed as half turns (module docstring).
+        ``v`` (m/step, signed: negative while reversing) and ``w`` (rad/step, wrapped to
+        (-pi, pi]), shape ``(N,)``, and the number of steps with ``v < 0``.
     """
     ta = np.asarray(t, dtype=np.float64)
     s = np.asarray(speed, dtype=np.float64)
@@ -162,19 +163,12 @@ def steps_from_twist(t: ArrayLike, speed: ArrayLike, yaw_rate: ArrayLike, *, rul
     dt = np.diff(ta)
     d = _integrate_samples(s, dt, rule)
     turn = _integrate_samples(r, dt, rule)
-    # reversing state per step: 1 while the last non-zero displacement was backwards
-    sign = np.where(d < 0, 1.0, np.where(d > 0, 0.0, np.nan))
-    idx = np.where(np.isfinite(sign), np.arange(sign.size), -1)
-    idx = np.maximum.accumulate(idx)
-    state = np.where(idx >= 0, sign[np.maximum(idx, 0)], 0.0)
-    flips = np.diff(np.concatenate(([0.0], state)))
-    w = wrap_angle(turn + np.pi * flips)
-    return np.abs(d), w, int(state.sum())
+    return d, wrap_angle(turn), int(np.count_nonzero(d < 0))
 
 
-def steps_from_positions(x: ArrayLike, y: ArrayLike, *, heading0: float | None = None
-                         ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Per-step ``v``, ``w`` from planar positions (m) by pose differences (KITTI convention).
+def steps_from_positions(x: ArrayLike, y: ArrayLike, *, heading0: float | None = None,
+                         yaw: ArrayLike | None = None) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Per-step ``v``, ``w`` from planar positions (m) by pose differences.
 
     Parameters
     ----------
@@ -182,15 +176,22 @@ def steps_from_positions(x: ArrayLike, y: ArrayLike, *, heading0: float | None =
         Positions of the ``N + 1`` poses (m).
     heading0:
         Heading of the start pose (rad), e.g. the odometry's yaw at ``t_0``; the first step then
-        turns from it to the first displacement direction. ``None``: the start heading is the
-        direction of the first non-zero displacement, so ``w[0] == 0``.
+        turns from it to the first step's heading. ``None``: the start heading is the heading of
+        the first moving step, so ``w[0] == 0``.
+    yaw:
+        Body yaw of each pose (rad), shape ``(N + 1,)``, or ``None``. Without it the KITTI
+        convention holds: ``v_k = |p_{k+1} - p_k| >= 0`` and a step's heading is the direction
+        of its displacement. With it, a step whose displacement points against the body's facing
+        (the mean of the yaws at its two ends, within 90 degrees) is a reversing step: ``v_k < 0``
+        and its heading is the displacement's direction plus ``pi``, i.e. the body's.
 
     Returns
     -------
     v, w, heading:
-        ``v`` (m/step), ``w`` (rad/step, wrapped to (-pi, pi]) of shape ``(N,)``, and the
-        accumulated heading of the ``N + 1`` poses, starting at the start heading. Integrating
-        ``v, w`` with :func:`mcan.drive.integrate` reproduces ``x, y`` to rounding.
+        ``v`` (m/step, signed), ``w`` (rad/step, wrapped to (-pi, pi]) of shape ``(N,)``, and
+        the accumulated heading of the ``N + 1`` poses, starting at the start heading.
+        Integrating ``v, w`` with :func:`mcan.drive.integrate` reproduces ``x, y`` to rounding.
+        While standing still the last heading is kept.
 
     Raises
     ------
@@ -209,6 +210,14 @@ def steps_from_positions(x: ArrayLike, y: ArrayLike, *, heading0: float | None =
     if not moving.any():
         raise DataFormatError("positions: the vehicle never moves; cannot derive a heading")
     raw = np.arctan2(dy, dx)
+    if yaw is not None:
+        ya = np.unwrap(np.asarray(yaw, dtype=np.float64))
+        if ya.shape != px.shape or not np.all(np.isfinite(ya)):
+            raise DataFormatError(f"positions: need one finite yaw per pose ({px.size}), got shape {ya.shape}")
+        facing = 0.5 * (ya[:-1] + ya[1:])
+        back = moving & (np.cos(raw - facing) < 0)
+        v = np.where(back, -v, v)
+        raw = np.where(back, raw + np.pi, raw)
     idx = np.maximum.accumulate(np.where(moving, np.arange(v.size), -1))
     first = int(np.argmax(moving))
     h0 = float(raw[first]) if heading0 is None else float(heading0)

@@ -207,12 +207,12 @@ def _steps(odom: OdometrySeries, t: NDArray[np.float64], twist_rule: str
         except DataFormatError as exc:
             raise DataFormatError(f"{odom.what}: {exc}") from exc
         if n_rev:
-            log.info("%s: %d reversing step(s) fed to the tracker as half turns", odom.what, n_rev)
+            log.info("%s: %d reversing step(s): the tracker moves backwards along its heading", odom.what, n_rev)
         return v, w, yaw0
     if odom.kind == "pose":
         assert pose is not None
         try:
-            v, w, heading = steps_from_positions(pose.x, pose.y, heading0=yaw0)
+            v, w, heading = steps_from_positions(pose.x, pose.y, heading0=yaw0, yaw=pose.yaw)
         except DataFormatError as exc:
             raise DataFormatError(f"{odom.what}: {exc}") from exc
         return v, w, float(heading[0])
@@ -240,7 +240,7 @@ def _fit_to_odometry(tx: NDArray[np.float64], ty: NDArray[np.float64], covered: 
     translation onto the odometry's dead reckoning ``odom_xy`` (m) at the covered poses within the
     first ``align_m`` metres of odometry travel (the whole drive for None). Returns the moved
     positions ``(T + 1, 2)`` (m) and the fit's record."""
-    travelled = np.concatenate(([0.0], np.cumsum(v)))
+    travelled = np.concatenate(([0.0], np.cumsum(np.abs(v))))
     window = covered & (travelled <= align_m) if align_m is not None else covered.copy()
     src, dst = np.column_stack((tx, ty))[window], odom_xy[window]
     extent = float(np.hypot(*(dst - dst[0]).T).max()) if len(dst) else 0.0
