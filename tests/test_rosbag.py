@@ -579,3 +579,78 @@ def test_truth_gap_is_left_out_of_the_score(tmp_path: Path) -> None:
     (a0, b0), (a1, b1) = cov["poses"]
     assert f"scored on {cov['n_covered']} of {d.n_steps + 1} poses" in report
     assert f"poses {a0}–{b0}" in report and f"poses {a1}–{b1}" in report and "`data.truth_max_gap_s` = 2.5 s" in report
+
+
+# ------------------------------------------------------------------------------------------
+# reversing: the estimate reverses too, with the body's heading and a negative speed
+# ------------------------------------------------------------------------------------------
+def reversing_drive(dt: float = 0.05) -> Drive:
+    """A small robot: 20 s forwards at 1 m/s weaving, 8 s back at 0.5 m/s turning, 4 s at rest with
+    its encoder jittering to -0.0015 m/s, 15 s forwards again; start pose (3 m, -2 m, 2.9 rad), so the
+    heading crosses +-pi."""
+    def n(s: float) -> int:
+        return int(round(s / dt))
+
+    k = np.arange(n(20))
+    speed = np.concatenate((np.full(n(20), 1.0), np.full(n(8), -0.5), np.where(np.arange(n(4)) % 5 == 2, -0.0015, 0),
+                            np.full(n(15), 1.0)))
+    rate = np.concatenate((0.3 * np.sin(2 * np.pi * k / n(10)), np.full(n(8), 0.2), np.zeros(n(4)),
+                           np.full(n(15), -0.1)))
+    return Drive.from_velocities(speed * dt, rate * dt, x0=3.0, y0=-2.0, heading0=2.9, dt=dt)
+
+
+def _read_odometry(bag_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``/mcan/odom`` of a rosbag2 folder read with rosbags: x, y, yaw (rad), twist linear.x, angular.z."""
+    from rosbags.highlevel import AnyReader
+
+    from mcan.io.stamped import yaw_from_quaternion
+
+    with AnyReader([bag_dir], default_typestore=STORE) as reader:
+        conns = [c for c in reader.connections if c.topic == ODOM_TOPIC]
+        msgs = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages(connections=conns)]
+    q = np.array([[m.pose.pose.orientation.x, m.pose.pose.orientation.y, m.pose.pose.orientation.z,
+                   m.pose.pose.orientation.w] for m in msgs])
+    xy = np.array([[m.pose.pose.position.x, m.pose.pose.position.y] for m in msgs])
+    yaw = yaw_from_quaternion(*q.T)
+    twist = np.array([[m.twist.twist.linear.x, m.twist.twist.angular.z] for m in msgs])
+    return xy, yaw, twist[:, 0], twist[:, 1]
+
+
+@pytest.mark.parametrize(("form", "odom_from"), [("ros1", "twist"), ("ros2", "pose")])
+def test_a_reversing_robot_is_tracked_reversing_and_published_with_its_heading(tmp_path: Path, form: str,
+                                                                               odom_from: str) -> None:
+    from pipeline.run import run
+
+    drive = reversing_drive()
+    stamps = jittered_stamps(drive.n_steps + 1, seed=11, dt=0.05, jitter=0.005)
+    topics = {"odom": (ODOM, odometry_messages(drive, stamps), stamps + 1_000_000),
+              "ground_truth": (TRUTH, truth_messages(drive, stamps), stamps + 2_000_000)}
+    if form == "ros1":
+        bag = write_bag1(tmp_path / "jackal.bag", topics)
+    else:
+        bag = write_bag(tmp_path / "turtlebot", {f"/{k}": v for k, v in topics.items()})
+    slash = "" if form == "ros1" else "/"
+    run_dir = tmp_path / "run"
+    res = run(cfg_of("data=rosbag", f"data.bag={bag}", f"data.odom_topic={slash}odom", f"data.odom_from={odom_from}",
+                     f"data.truth_topic={slash}ground_truth", "data.twist_rule=next", "model=multiscale", "logs=off",
+                     "logs.ros2_odometry=true", "progress=false", "compute.n_jobs=1", "report.figures=false"), run_dir)
+    d = read_drive(next((run_dir / "data" / "rosbag" / "drives").glob("*.parquet")))
+    np.testing.assert_allclose(d.v, drive.v, atol=1e-9)  # the reversing steps are v < 0 on the way in
+    row = res["score"]["metrics"].iloc[0]
+    assert row.paper_ate_per_m < 2e-3  # 0.2 % of the 36 m driven
+    (out,) = (run_dir / "ros2" / "multi").iterdir()
+    xy, yaw, speed, turn = _read_odometry(out)
+    assert len(yaw) == drive.n_steps + 1
+    # heading: the body's throughout (no half turn while reversing), continuous through +-pi
+    off = np.degrees(np.abs(np.angle(np.exp(1j * (yaw - drive.heading)))))
+    assert off.max() < 3.0
+    # speed sign follows the input: forwards > 0, backwards < 0; at rest (jitter) it stays near zero
+    dt = np.diff(stamps) / 1e9
+    given = drive.v / dt
+    moving = np.abs(given) > 0.2
+    inner = moving & np.concatenate(([False], moving[:-1])) & np.concatenate((moving[1:], [False]))
+    assert np.all(np.sign(speed[1:][inner]) == np.sign(given[inner]))
+    assert np.sum(given < -0.2) > 100 and np.all(np.abs(speed[1:][np.abs(given) < 0.01]) < 0.05)
+    # the heading rate is the robot's (|w| <= 0.3 rad/s), no +-pi / dt spikes at the turnarounds
+    assert np.abs(turn).max() < 0.5
+    assert np.hypot(*(xy[-1] - drive.xy[-1])) < 0.1
