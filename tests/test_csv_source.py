@@ -30,7 +30,7 @@ def data_conf(path: Path, **kw: Any) -> SimpleNamespace:
         if key.startswith("col_"):
             setattr(columns, key[4:], kw.pop(key))
     base = {"file": str(path), "truth_file": None, "columns": columns, "time_unit": "s", "twist_rule": "trapezoid",
-            "max_gap_s": 1.0, "sources": ["csv"]}
+            "max_gap_s": 1.0, "truth_max_gap_s": 2.5, "sources": ["csv"]}
     return SimpleNamespace(**{**base, **kw})
 
 
@@ -165,6 +165,33 @@ def test_pose_table(tmp_path: Path, kitti04: Drive, with_heading: bool) -> None:
     np.testing.assert_allclose(d.xy, kitti04.xy, atol=1e-9)
 
 
+def test_a_sparse_truth_table_is_interpolated_and_a_hole_in_it_is_not_scored(tmp_path: Path, kitti04: Drive) -> None:
+    t = jittered(kitti04.n_steps + 1, seed=5)  # 10 Hz odometry
+    dt = np.diff(t)
+    pd.DataFrame({"t": t, "v": np.concatenate(([0.0], kitti04.v / dt)),
+                  "w": np.concatenate(([0.0], kitti04.w / dt))}).to_csv(tmp_path / "odom.csv", index=False)
+    tt = np.arange(t[0], t[-1], 1.0)  # truth at 1 Hz, with a 6 s hole from 10 s on
+    tt = tt[(tt < 10.0) | (tt > 15.5)]
+    truth = pd.DataFrame({"t": tt, **{k: np.interp(tt, t, getattr(kitti04, k)) for k in ("x", "y", "heading")}})
+    truth.to_csv(tmp_path / "truth.csv", index=False)
+    conf = data_conf(tmp_path / "odom.csv", truth_file=str(tmp_path / "truth.csv"), twist_rule="next")
+    d = read_csv_drive(conf).drive  # max_gap_s = 1 s bounds the odometry; the truth's 1 s and 6 s are its own
+    cov = d.meta["truth_coverage"]
+    kept = t[cov["dropped_before"]:t.size - cov["dropped_after"]]
+    after = np.searchsorted(tt, kept, side="left")  # the truth interval around each pose
+    inside = (after > 0) & (tt[np.minimum(after, tt.size - 1)] - tt[np.maximum(after - 1, 0)] <= 2.5)
+    expected = (np.isin(kept, tt)) | inside
+    assert cov["limit_key"] == "data.truth_max_gap_s" and len(cov["poses"]) == 2
+    assert cov["n_covered"] == int(expected.sum()) and 0.6 < cov["fraction"] < 0.9
+    lo, hi = cov["times_s"][0][1], cov["times_s"][1][0]
+    assert lo < 10.0 - t[0] and hi > 15.5 - t[0]  # the hole is left out, and only it
+    np.testing.assert_allclose(d.xy[expected], np.column_stack((np.interp(kept, tt, truth.x),
+                                                                np.interp(kept, tt, truth.y)))[expected], atol=1e-9)
+    msg = _fails(tmp_path / "odom.csv", truth_file=str(tmp_path / "truth.csv"), twist_rule="next",
+                 truth_max_gap_s=0.5)
+    assert "data.truth_max_gap_s = 0.5 s" in msg
+
+
 def test_ns_integer_stamps_are_kept_exactly(tmp_path: Path) -> None:
     ns = 1_700_000_000_123_456_789 + np.arange(5, dtype=np.int64) * 100_000_001
     pd.DataFrame({"t": ns, "x": np.arange(5.0), "y": np.zeros(5)}).to_csv(tmp_path / "p.csv", index=False)
@@ -204,7 +231,7 @@ def test_check_csv_names_key_and_value(tmp_path: Path) -> None:
     cases = [({"file": str(tmp_path / "nope.csv")}, "data.file="), ({"truth_file": "/no/truth.csv"}, "data.truth_file"),
              ({"col_v": "t"}, "every column needs its own name"), ({"col_x": " "}, "data.columns.x=' '"),
              ({"time_unit": "min"}, "data.time_unit='min'"), ({"twist_rule": "euler"}, "data.twist_rule='euler'"),
-             ({"max_gap_s": 0.0}, "data.max_gap_s=0.0")]
+             ({"max_gap_s": 0.0}, "data.max_gap_s=0.0"), ({"truth_max_gap_s": -1}, "data.truth_max_gap_s=-1")]
     for kw, expected in cases:
         with pytest.raises(ConfigError, match=re.escape(expected)):
             check_csv(SimpleNamespace(data=data_conf(f, **kw), stages=["generate"]))

@@ -12,4 +12,5 @@ truth_file: null          # optional ground truth, t, x, y[, heading] with the s
 columns: {t: t, v: v, w: w, x: x, y: y, heading: heading}
 time_unit: s
 twist_rule: trapezoid
-max_gap_s: 1.0
+max_gap_s: 1.0            # longest interval between two odometry rows (s)
+truth_max_gap_s: 2.5      # longest truth interval interpolated (s); poses in longer ones are not scored

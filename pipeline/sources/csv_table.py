@@ -6,13 +6,16 @@ One row per sample, with a header row. Two layouts, chosen by the columns presen
   ``w`` (rad/s, counter-clockwise), integrated over each interval by ``data.twist_rule``
   (:mod:`mcan.io.stamped`), so each row-to-row interval is one step;
 * **poses** ``t, x, y[, heading]``: positions (m) and, optionally, the yaw (rad,
-  counter-clockwise from +x); steps by pose differences, the heading only sets the start.
+  counter-clockwise from +x); steps by pose differences. The heading sets the start and signs
+  the steps: a step against the heading is a reversing step (``v < 0``).
 
 ``t`` is in ``data.time_unit`` (``s``, ``ms``, ``us`` or ``ns``; absolute or relative). The column
 names are ``data.columns.{t,v,w,x,y,heading}``. When both layouts' columns are present the
 velocities are used. ``data.truth_file`` (optional) is a second table ``t, x, y[, heading]``
-with the same names and time unit, matched to the odometry times; without it, scores compare
-against the odometry's own dead reckoning (:mod:`pipeline.sources.stamped`).
+with the same names and time unit, matched to the odometry times; it may be sparser than the
+odometry (interpolated within intervals up to ``data.truth_max_gap_s``; poses inside longer
+ones are not scored). Without it, scores compare against the odometry's own dead reckoning
+(:mod:`pipeline.sources.stamped`).
 """
 
 from __future__ import annotations
@@ -104,7 +107,7 @@ def read_csv_drive(d: Any, *, name: str | None = None) -> StampedDrive:
     meta = {"source": "csv", "file": str(path.resolve()), "layout": layout, "twist_rule": d.twist_rule,
             "truth_file": str(Path(d.truth_file).resolve()) if d.truth_file else None}
     return build_drive(odom, truth, name=name or f"csv/{path.stem}", twist_rule=d.twist_rule, max_gap=d.max_gap_s,
-                       meta=meta)
+                       meta=meta, truth_max_gap=d.truth_max_gap_s)
 
 
 def check_csv(cfg: Any) -> None:
@@ -134,3 +137,4 @@ def check_csv(cfg: Any) -> None:
     if d.twist_rule not in TWIST_RULES:
         raise ConfigError(f"data.twist_rule={d.twist_rule!r}: choose one of {list(TWIST_RULES)}")
     check_gap(d.max_gap_s)
+    check_gap(d.truth_max_gap_s, "data.truth_max_gap_s")
