@@ -159,7 +159,7 @@ class DataConf:
     odom_topic: str = "/odom"  # nav_msgs/msg/Odometry, geometry_msgs/msg/TwistStamped (or ...WithCovariance...)
     odom_from: str = "twist"  # twist (integrated over each step) or pose (pose differences)
     truth_topic: str | None = None  # ground truth: a pose topic (Odometry, PoseStamped, ...) or sensor_msgs/NavSatFix
-    truth_max_gap_s: float | None = 2.5  # rosbag truth: interpolated (and scored) only inside intervals up to this (s)
+    truth_max_gap_s: float | None = 2.5  # rosbag and CSV truth: interpolated (and scored) only inside intervals up to this (s)
     truth_align_m: float | None = 50.0  # rosbag GPS truth: fitted to the odometry over its first metres (null: all)
     stamps: str = "header"  # header (header.stamp) or log (the time the bag recorded the message)
     file: str | None = None  # CSV table: t, v, w (m/s, rad/s) or t, x, y[, heading] (m, rad)
@@ -230,6 +230,8 @@ class LogsConf:
     rrd_float16: bool = False  # activity windows in the .rrd as float16 (the MCAP keeps float32)
     max_drives: int | None = None  # log only the first N drives of each data set (None: all)
     ros2_odometry: bool = False  # track also writes the rosbag2 ros2/<model>/<drive>/ (Odometry on /mcan/odom)
+    live: bool = False  # also stream each Rerun recording to the viewer at live_url as it is written
+    live_url: str = "rerun+http://127.0.0.1:9876/proxy"  # the viewer's gRPC URL (`rerun` listens on 9876)
 
 
 @dataclass
