@@ -9,6 +9,12 @@ Records the wall time of every process, what tracking cost inside each tracked r
 most ``tracking.wait_s``; both in ``tracking.json``), and, outside the pipeline, what the helper's
 work costs by itself: importing mlflow and opening an existing store, and creating a new one.
 
+It also measures the alternative to the helper process, MLflow's own asynchronous logging
+(``mlflow.config.enable_async_logging()``, a logging thread in the pipeline's process): what it
+costs inside the process (import, open the store, start the run, log the run's params and metrics
+asynchronously, end the run), and what the store says of a run whose process is killed with
+``kill -9`` while it runs (``async_status_after_kill9``; the helper makes it KILLED).
+
 The machine's load average is recorded beside the figures (a shared 2-core machine: compare
 the medians of the interleaved runs). Writes ``outputs/bench/tracking.json`` and merges its
 figures into ``outputs/bench/bench.json`` (other keys are kept).
@@ -98,6 +104,55 @@ def helper_costs(work: Path) -> dict[str, float]:
             "helper_new_store_open_s": round(float(out_new.split()[1]), 3)}
 
 
+ASYNC_RUN = """
+import json, os, sys, time
+t0 = time.perf_counter()
+import mlflow
+mlflow.config.enable_async_logging(True)
+mlflow.set_tracking_uri(sys.argv[1])
+mlflow.set_experiment("bench-async")
+run = mlflow.start_run()
+params = json.loads(sys.argv[2])
+mlflow.log_params(params, synchronous=False)
+mlflow.log_metrics({f"m{i}": float(i) for i in range(40)}, synchronous=False)
+t1 = time.perf_counter()
+print(run.info.run_id, flush=True)
+if sys.argv[3] == "wait":
+    time.sleep(600)
+mlflow.end_run()
+print(t1 - t0, time.perf_counter() - t0, flush=True)
+"""
+
+
+def async_logging_alternative(work: Path, config: Path) -> dict[str, Any]:
+    """MLflow's asynchronous logging in the pipeline's own process: its cost there, and kill -9.
+
+    ``config`` is a pipeline run's ``config.yaml``: its flattened keys are the params logged."""
+    from omegaconf import OmegaConf
+
+    sys.path.insert(0, str(ROOT))
+    from pipeline.mlflow_store import flat_params
+
+    params = flat_params(OmegaConf.load(config))
+    uri = f"sqlite:///{work / 'async.db'}"
+    _timed([sys.executable, "-c", ASYNC_RUN, uri, json.dumps(params), "end"])  # create the store once
+    wall, cpu, out = _timed([sys.executable, "-c", ASYNC_RUN, uri, json.dumps(params), "end"])
+    logged_s, total_s = (float(x) for x in out.split()[1:3])
+    proc = subprocess.Popen([sys.executable, "-c", ASYNC_RUN, uri, json.dumps(params), "wait"], cwd=ROOT,
+                            stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    assert proc.stdout is not None
+    run_id = proc.stdout.readline().strip()
+    time.sleep(2.0)  # the asynchronous queue has been flushed
+    proc.kill()  # kill -9
+    proc.wait()
+    from mlflow.tracking import MlflowClient
+
+    status = MlflowClient(tracking_uri=uri).get_run(run_id).info.status
+    return {"async_in_process_to_logged_s": round(logged_s, 3), "async_in_process_total_s": round(total_s, 3),
+            "async_process_wall_s": round(wall, 3), "async_process_cpu_s": round(cpu, 3),
+            "async_n_params": len(params), "async_status_after_kill9": status}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
@@ -110,6 +165,7 @@ def main() -> None:
         res.update(helper_costs(work))
         warm = f"tracking.uri=sqlite:///{work / 'warm.db'}"
         pipeline_run(work, "warmup", warm, "data.n_drives=1", "data.length_km=1")  # creates the store
+        res.update(async_logging_alternative(work, work / "warmup" / "config.yaml"))
         off, on, fresh = [], [], []
         for i in range(args.repeat):
             off.append(pipeline_run(work, f"off{i}", "tracking=off"))
@@ -138,7 +194,8 @@ def main() -> None:
     bench = json.loads(bench_path.read_text()) if bench_path.is_file() else {}
     keys = ["make_run_off_median_s", "make_run_tracked_median_s", "tracking_added_median_s",
             "tracking_added_new_store_median_s", "tracking_wait_at_end_median_s", "tracking_start_median_s",
-            "tracking_in_process_max_s", "helper_existing_store_cpu_s", "helper_new_store_open_s"]
+            "tracking_in_process_max_s", "helper_existing_store_cpu_s", "helper_new_store_open_s",
+            "async_in_process_total_s", "async_status_after_kill9"]
     bench.update({f"tracking_{k}" if not k.startswith("tracking") else k: res[k] for k in keys})
     bench["tracking_load_avg"] = res["load_avg_1_5_15_before"]
     bench_path.write_text(json.dumps(bench, indent=2))
@@ -150,6 +207,9 @@ def main() -> None:
     print(f"helper alone: import mlflow {res['helper_import_mlflow_s']:.2f} s + open store and log a run "
           f"{res['helper_open_store_and_run_s']:.2f} s ({res['helper_existing_store_cpu_s']:.2f} s CPU); "
           f"new store: create + migrate {res['helper_new_store_open_s']:.2f} s")
+    print(f"MLflow's asynchronous logging in the process instead: {res['async_in_process_total_s']:.2f} s in the "
+          f"process ({res['async_n_params']} params), and a run killed with kill -9 stays "
+          f"{res['async_status_after_kill9']}")
     print(f"load average before: {', '.join(f'{x:.1f}' for x in load_before)} on {os.cpu_count()} cores")
     print(f"wrote {args.out / 'tracking.json'} and merged into {bench_path}")
 
