@@ -22,7 +22,7 @@ from mcan.errors import ConfigError
 from mcan.params import NetworkParams
 from mcan.tracker import TrackerConfig
 from pipeline.compute import check_compute, check_compute_reachable
-from pipeline.logs.settings import check_logs
+from pipeline.logs.settings import check_live_viewer, check_logs
 from pipeline.mlflow_store import check_tracking
 from pipeline.schema import Config
 from pipeline.sources import check_csv, check_rosbag
@@ -186,7 +186,7 @@ def check_report(cfg: Config) -> None:
 CHECKS: list[Callable[[Config], None]] = [check_stages, check_model, check_network, check_data, check_logs,
                                           check_report, check_rosbag, check_csv, check_dynamics, check_compute,
                                           check_ga, check_tracking, check_noise_study, check_trackers,
-                                          check_compute_reachable]
+                                          check_compute_reachable, check_live_viewer]
 
 
 def check_config(cfg: Config) -> None:

@@ -59,6 +59,7 @@ from rerun.chunk import Chunk
 from mcan.drive import Drive
 from mcan.tracker import TrackResult
 from pipeline.logs import rerun_columns as rc
+from pipeline.logs import rerun_live
 from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status, heading_deg
 
 __all__ = ["COLORS", "FLIP", "RERUN_VERSION", "RerunSink", "blueprint", "check_rerun_version", "run_document"]
@@ -270,7 +271,7 @@ class RerunSink:
         extent = (float(tx.min()), float(tx.max()), float(ty.min()), float(ty.max()))
         rec = rr.RecordingStream(application_id(meta.model), recording_id=meta.recording_id)
         self._rec = rec
-        rec.save(self.path)
+        rerun_live.open_sinks(rec, self.path, meta.settings)  # the file; the viewer with logs.live
         rec.log_file_from_contents(file_path="layout.rbl", file_contents=layout_file(meta))  # the default layout
         rec.set_log_time_enabled(False)
         rec.send_recording_name(f"MCAN {meta.model} {meta.drive_name}")
@@ -369,7 +370,7 @@ class RerunSink:
         self._last_step = last
         now = time.perf_counter()
         if now - self._flushed >= FLUSH_EVERY_S:  # on disk at most about this far behind
-            rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            rerun_live.flush(rec, FLUSH_TIMEOUT_S, meta.settings)
             self._flushed = now
 
     def _events(self, b: StepBlock) -> None:
@@ -430,7 +431,7 @@ class RerunSink:
                     static=True)
         finally:
             try:
-                rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+                rerun_live.flush(rec, FLUSH_TIMEOUT_S, meta.settings)
             except BaseException:
                 _STUCK.append(rec)  # a writer that cannot write: disconnect() would wait for it forever
                 raise
