@@ -2,8 +2,11 @@
 
 Usage: ``python bench/bench_logging.py [--repeats 11] [--snapshot-every 10]``.
 
-The measure is the tracker loop with logs over the tracker alone (``tracker.run`` on the
-whole drive), snapshot every 10 steps: ``full`` (MCAP + ``.rrd``, activity snapshots) and
+The tracker is the one the pipeline ships: the ``multi`` model of the default configuration
+(``conf/config.yaml``: ``model=both``, ``network=tuned``), built as the track stage builds it
+(:func:`pipeline.common.tracker_configs`). The measure is the tracker loop with logs over the
+tracker alone (``tracker.run`` on the whole drive), snapshot every 10 steps: ``full`` (MCAP +
+``.rrd``, activity snapshots) and
 ``light`` (MCAP + ``.rrd``, no activity). Each case is timed ``--repeats`` times, the cases
 interleaved, and the best time is kept (a shared 2-core machine; the median is printed too).
 The sinks write in their own thread while the tracker tracks, so the wall time counts what
@@ -28,7 +31,10 @@ import numpy as np
 
 from mcan.io import load_kitti_drive
 from mcan.tracker import Tracker, TrackerConfig
+from pipeline.common import tracker_configs
 from pipeline.logs import LogSettings, track_with_logs
+from pipeline.run import CONF_DIR
+from pipeline.schema import register, to_object
 
 ROOT = Path(__file__).resolve().parents[1]
 KITTI = ROOT.parent / "shared" / "data" / "kitti" / "poses" / "00.txt"
@@ -49,14 +55,25 @@ def _cases(k: int) -> dict[str, LogSettings | None]:
     }
 
 
+def shipped_tracker() -> tuple[TrackerConfig, str]:
+    """The ``multi`` tracker of the default configuration, and the network file it comes from."""
+    from hydra import compose, initialize_config_dir
+
+    register()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        choice = compose(config_name="config", return_hydra_config=True).hydra.runtime.choices.network
+        cfg = to_object(compose(config_name="config"))
+    return tracker_configs(cfg, cfg.network)["multi"], cfg.network.file or f"conf/network/{choice}.yaml"
+
+
 def _size_mb(path: Path) -> float:
     return path.stat().st_size / 1e6 if path.is_file() else 0.0
 
 
-def measure(repeats: int, k: int) -> dict[str, dict[str, float]]:
+def measure(repeats: int, k: int, config: TrackerConfig) -> dict[str, dict[str, float]]:
     """Best/median time and file sizes per case."""
     drive = load_kitti_drive(KITTI)
-    tracker = Tracker(TrackerConfig.multiscale(), x0=drive.x[0], y0=drive.y[0], heading0=drive.heading[0])
+    tracker = Tracker(config, x0=drive.x[0], y0=drive.y[0], heading0=drive.heading[0])
     cases = _cases(k)
     work = OUT / "logging_files"
 
@@ -111,11 +128,13 @@ def main() -> int:
     if not KITTI.is_file():
         print(f"bench_logging: SKIPPED - KITTI 00 poses not found at {KITTI}")
         return 0
+    config, network = shipped_tracker()
     load_before = os.getloadavg()
-    rows = measure(args.repeats, args.snapshot_every)
+    rows = measure(args.repeats, args.snapshot_every, config)
     load = [round(x, 2) for x in (*load_before, *os.getloadavg())]
     n = int(rows["off"]["n_steps"])
-    print(f"KITTI 00: {n} steps, snapshot every {args.snapshot_every} steps, best of {args.repeats}; "
+    print(f"KITTI 00: {n} steps, shipped multiscale tracker ({network}), snapshot every {args.snapshot_every} steps, "
+          f"best of {args.repeats}; "
           f"load average (1, 5, 15 min) before {load[:3]}, after {load[3:]} on {os.cpu_count()} cores")
     print(f"{'case':24s} {'best ms':>8s} {'median':>8s} {'ratio':>6s} {'+ms':>7s} {'cpu ratio':>9s} "
           f"{'mcap MB':>8s} {'rrd MB':>7s}")
@@ -138,7 +157,8 @@ def main() -> int:
         got = rows[level]["ratio"]
         print(f"logging_overhead_{level} = {got:.2f} (target <= {target}: {'met' if got <= target else 'NOT met'})")
     OUT.mkdir(parents=True, exist_ok=True)
-    report = {"drive": "kitti/00", "n_steps": n, "snapshot_every": args.snapshot_every, "repeats": args.repeats,
+    report = {"drive": "kitti/00", "n_steps": n, "network": network, "snapshot_every": args.snapshot_every,
+              "repeats": args.repeats,
               "load_average_before": load[:3], "load_average_after": load[3:], "cpu_count": os.cpu_count(),
               "cases": rows, "total_full_mb": rows["full"]["mcap_mb"] + rows["full"]["rrd_mb"], **keys}
     (OUT / "logging.json").write_text(json.dumps(report, indent=2))

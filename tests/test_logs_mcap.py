@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from dataclasses import replace
@@ -102,14 +103,16 @@ def test_full_run_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, com
     snap_steps = sorted(cap.maps)
     assert snap_steps == [*range(0, N_STEPS, K), N_STEPS]
     ticks = [*range(0, N_STEPS, VIEW), N_STEPS]
-    for topic in ("/tf", "/metrics", "/location/estimate", "/location/truth", "/hd_ring", "/activity/peak",
-                  *[f"/activity/scale{k}" for k in range(4)]):
+    for topic in ("/metrics", "/hd_ring", "/activity/peak", *[f"/activity/scale{k}" for k in range(4)]):
         assert counts[topic] == len(ticks), topic
-    assert counts["/path/truth"] == 1 and counts["/path/estimate"] == counts["/steps"]
+    for topic in ("/tf", "/location/estimate", "/location/truth"):  # the motion: every step (dt = 0.1 s)
+        assert counts[topic] == N_STEPS + 1, topic
+    assert counts["/path/truth"] == 1 and counts["/path/estimate"] >= len(snap_steps)
 
     # times: the data's own epoch plus step * dt
     t0 = 1_700_000_000_500_000_000
-    assert [t for t, _ in msgs["/tf"]] == [t0 + s * 100_000_000 for s in ticks]
+    assert [t for t, _ in msgs["/tf"]] == [t0 + s * 100_000_000 for s in range(N_STEPS + 1)]
+    assert [t for t, _ in msgs["/metrics"]] == [t0 + s * 100_000_000 for s in ticks]
     assert meta["run"]["time_source"] == "drive (t0_unix_s)" and meta["run"]["time_origin_ns"] == str(t0)
 
     # every per-step record, at full precision in the local frame
@@ -158,8 +161,8 @@ def test_full_run_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, com
     _, tf = msgs["/tf"][2]
     est, tru = tf.transforms
     assert (est.parent_frame_id, est.child_frame_id, tru.child_frame_id) == ("map", "base_link", "truth")
-    assert est.translation.x == pytest.approx(res.x[ticks[2]] - ox, abs=1e-9)
-    assert est.rotation.z == pytest.approx(math.sin(res.heading[ticks[2]] / 2))
+    assert est.translation.x == pytest.approx(res.x[2] - ox, abs=1e-9)
+    assert est.rotation.z == pytest.approx(math.sin(res.heading[2] / 2))
     _, path = msgs["/path/estimate"][-1]
     assert path.frame_id == "map" and path.poses[-1].position.x == pytest.approx(res.x[-1] - ox, abs=1e-9)
     _, truth_path = msgs["/path/truth"][0]
@@ -319,3 +322,178 @@ def test_headings_are_wrapped_degrees_in_both_files() -> None:
     rad = np.array([0.0, np.pi / 2, np.pi, -np.pi, 3 * np.pi, -2.5 * np.pi, 15.8])  # 15.8 rad = 905 deg
     np.testing.assert_allclose(heading_deg(rad), [0.0, 90.0, -180.0, -180.0, -180.0, -90.0, np.degrees(15.8) - 1080.0],
                                atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# What a Foxglove user sees: the motion at every step, the path at every snapshot, the layout
+
+LAYOUT = Path(__file__).resolve().parents[1] / "docs" / "foxglove_layout.json"
+
+
+@pytest.fixture(scope="module")
+def full_run(tracker: Tracker, drive: Drive, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any]:
+    """A full-level run of the synthetic drive (a CRS, so the map fixes are there) and its result."""
+    out = tmp_path_factory.mktemp("full_run")
+    _reset(tracker, drive)
+    res = _run(tracker, drive, out, LogSettings(snapshot_every=K, viewer_every=VIEW))
+    return out / "run.mcap", res
+
+
+def _yaw(q: Any) -> float:
+    """Heading (rad) of a quaternion about z, as the files write it."""
+    assert q.x == 0.0 and q.y == 0.0
+    return 2.0 * math.atan2(q.z, q.w)
+
+
+def _same_heading(a: float, b: np.ndarray | float) -> bool:
+    return bool(np.allclose(np.cos(a - np.asarray(b)), 1.0, atol=1e-12))
+
+
+def test_motion_at_every_step_with_monotonic_times(full_run: tuple[Path, Any], drive: Drive) -> None:
+    from pyproj import Transformer
+
+    path, res = full_run
+    _, msgs, meta, _ = read_mcap(path)
+    ox, oy = drive.x[0], drive.y[0]
+    t0, dt_ns = int(meta["run"]["time_origin_ns"]), 100_000_000
+    assert meta["run"]["motion_every"] == "1"
+    for topic in ("/tf", "/location/estimate", "/location/truth"):
+        times = np.array([t for t, _ in msgs[topic]])
+        np.testing.assert_array_equal(times, t0 + dt_ns * np.arange(N_STEPS + 1))  # every step, in order
+        assert np.all(np.diff(times) > 0), topic
+    for step, (t, tf) in enumerate(msgs["/tf"]):  # each transform is the pose of its step
+        est, tru = tf.transforms
+        assert est.timestamp.ToNanoseconds() == tru.timestamp.ToNanoseconds() == t
+        assert (est.translation.x + ox, est.translation.y + oy) == pytest.approx((res.x[step], res.y[step]), abs=1e-6)
+        assert (tru.translation.x + ox, tru.translation.y + oy) == pytest.approx((drive.x[step], drive.y[step]),
+                                                                                 abs=1e-6)
+        assert _same_heading(_yaw(est.rotation), res.heading[step]) and _same_heading(_yaw(tru.rotation),
+                                                                                     drive.heading[step])
+    to_lonlat = Transformer.from_crs("EPSG:32635", "EPSG:4326", always_xy=True)
+    for topic, (x, y) in (("/location/estimate", (res.x, res.y)), ("/location/truth", (drive.x, drive.y))):
+        lon, lat = to_lonlat.transform(x, y)
+        fixes = [m for _, m in msgs[topic]]
+        np.testing.assert_allclose([f.latitude for f in fixes], lat, rtol=0, atol=1e-9)
+        np.testing.assert_allclose([f.longitude for f in fixes], lon, rtol=0, atol=1e-9)
+        assert {f.frame_id for f in fixes} == {"base_link" if topic.endswith("estimate") else "truth"}
+        assert [f.timestamp.ToNanoseconds() for f in fixes] == [t for t, _ in msgs[topic]]
+    assert np.ptp([f.latitude for _, f in msgs["/location/estimate"]]) > 1e-4  # the drive moves on the map
+
+
+def _check_paths(msgs: dict[str, list[tuple[int, Any]]], meta: dict[str, dict[str, str]], est: Any, every: int,
+                 view: int) -> list[int]:
+    """Every ``/path/estimate`` message: at a snapshot step or a block's end, its poses the ticks
+    so far and then the estimate of its own step. Returns the steps it was written at."""
+    t0, dt_ns = int(meta["run"]["time_origin_ns"]), round(float(meta["run"]["dt_s"]) * 1e9)
+    ox, oy = float(meta["run"]["origin_x"]), float(meta["run"]["origin_y"])
+    block_ends = {int(decode_step_block(b)["step"][-1]) for _, b in msgs["/steps"]}
+    times = [t for t, _ in msgs["/path/estimate"]]
+    assert all(b > a for a, b in itertools.pairwise(times))  # monotonic log times
+    steps = [(t - t0) // dt_ns for t in times]
+    assert [t0 + s * dt_ns for s in steps] == times
+    snaps = {*range(0, N_STEPS + 1, every), N_STEPS}
+    assert snaps <= set(steps) and set(steps) <= snaps | block_ends
+    for step, (t, p) in zip(steps, msgs["/path/estimate"], strict=True):
+        assert p.frame_id == "map" and p.timestamp.ToNanoseconds() == t
+        want = [s for s in range(0, step + 1) if s % view == 0 or s == N_STEPS]
+        if want[-1] != step:
+            want.append(step)
+        xy = np.array([(q.position.x + ox, q.position.y + oy) for q in p.poses])
+        np.testing.assert_allclose(xy, np.column_stack((est.x[want], est.y[want])), rtol=0, atol=1e-6)
+        last = p.poses[-1]  # the estimate at that very step
+        assert (last.position.x + ox, last.position.y + oy) == pytest.approx((est.x[step], est.y[step]), abs=1e-6)
+        assert _same_heading(_yaw(last.orientation), est.heading[step])
+    return steps
+
+
+def test_estimated_path_at_every_snapshot(full_run: tuple[Path, Any]) -> None:
+    path, res = full_run
+    _, msgs, meta, _ = read_mcap(path)
+    steps = _check_paths(msgs, meta, res, K, VIEW)
+    assert len(steps) >= N_STEPS // K + 1 and steps[-1] == N_STEPS
+
+
+def test_light_level_path_at_every_snapshot_step(tracker: Tracker, drive: Drive, tmp_path: Path) -> None:
+    """No snapshots are taken at level light; the path still follows ``snapshot_every``."""
+    _reset(tracker, drive)
+    res = _run(tracker, drive, tmp_path, LogSettings(level="light", snapshot_every=7, viewer_every=30))
+    counts, msgs, meta, _ = read_mcap(tmp_path / "run.mcap")
+    assert "/activity/values" not in counts
+    steps = _check_paths(msgs, meta, res, 7, 30)
+    assert {*range(0, N_STEPS + 1, 7)} <= set(steps)
+
+
+def test_motion_rate_for_fast_steps(tmp_path: Path) -> None:
+    """Steps of 20 ms: /tf and the fixes every 5th step (10 Hz of data time) and the last one."""
+    from pipeline.logs.mcap_sink import MOTION_HZ, motion_every
+
+    assert [motion_every(dt) for dt in (1.0, 0.1, 0.05, 0.02, 0.03, 0.001)] == [1, 1, 2, 5, 3, 100]
+    rng = np.random.default_rng(5)
+    n = 123
+    d = Drive.from_velocities(np.abs(rng.normal(0.2, 0.05, n)), rng.normal(0.0, 0.01, n), x0=385_000.0,
+                              y0=6_672_000.0, heading0=0.0, dt=0.02, name="fast/0",
+                              meta={"crs": "EPSG:32635", "t0_unix_s": 1_700_000_000.0})
+    tr = Tracker(TrackerConfig.multiscale(size=32), x0=d.x[0], y0=d.y[0], heading0=d.heading[0])
+    track_with_logs(tr, d, tmp_path, LogSettings(level="light"), sinks=[McapSink(tmp_path / "run.mcap")])
+    _, msgs, meta, _ = read_mcap(tmp_path / "run.mcap")
+    assert meta["run"]["motion_every"] == "5"
+    t0 = 1_700_000_000 * 10**9
+    for topic in ("/tf", "/location/estimate", "/location/truth"):
+        steps = [(t - t0) // 20_000_000 for t, _ in msgs[topic]]
+        assert steps == [*range(0, n, 5), n], topic
+        gaps_s = np.diff([t for t, _ in msgs[topic]]) / 1e9
+        assert np.all(gaps_s > 0) and gaps_s.max() <= 1.0 / MOTION_HZ + 1e-9
+
+
+def _layout_topics(layout: dict[str, Any]) -> dict[str, set[str]]:
+    """The topics a Foxglove layout's panels read, by panel type (``3D``, ``map``, ``Image``, ...)."""
+    out: dict[str, set[str]] = {}
+    for pid, cfg in layout["configById"].items():
+        kind = pid.split("!")[0]
+        got = out.setdefault(kind, set())
+        if kind == "3D":
+            got |= {t for t, c in cfg["topics"].items() if c.get("visible")}
+        elif kind == "map":
+            got |= {cfg["followTopic"], *cfg["topicColors"]}
+        elif kind == "Image":
+            got.add(cfg["imageMode"]["imageTopic"])
+        elif kind == "Plot":
+            got |= {p["value"] for p in cfg["paths"]}
+        elif kind == "RawMessages":
+            got.add(cfg["topicPath"])
+    return out
+
+
+def _leaves(node: Any) -> list[str]:
+    return [node] if isinstance(node, str) else _leaves(node["first"]) + _leaves(node["second"])
+
+
+def test_foxglove_layout_reads_this_projects_topics(full_run: tuple[Path, Any]) -> None:
+    """docs/foxglove_layout.json: every panel of the tree configured, every topic it names in the
+    MCAP of a run with the schema its panel draws, every plotted field in the messages."""
+    layout = json.loads(LAYOUT.read_text())
+    assert sorted(_leaves(layout["layout"])) == sorted(layout["configById"])  # one panel per config
+    by_kind = _layout_topics(layout)
+    assert {"3D", "map", "Image", "Plot"} <= set(by_kind)
+    path, _ = full_run
+    counts, msgs, _, summary = read_mcap(path)
+    schema_of = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    want = {"3D": {"foxglove.PosesInFrame", "foxglove.SceneUpdate"}, "map": {"foxglove.LocationFix"},
+            "Image": {"foxglove.RawImage"}}
+    for kind, schemas in want.items():
+        for topic in by_kind[kind]:
+            assert topic in schema_of and schema_of[topic] in schemas, (kind, topic)
+            assert counts[topic] > 0, topic
+    assert by_kind["3D"] >= {"/path/estimate", "/path/truth", "/hd_ring"}
+    assert by_kind["map"] == {"/location/estimate", "/location/truth"}
+    assert by_kind["Image"] == {f"/activity/scale{k}" for k in range(4)}
+    for value in by_kind["Plot"]:  # /topic.field: a field of the topic's JSON schema, a number in every message
+        topic, field = value.split(".", 1)
+        assert schema_of[topic] == JSON_SCHEMAS[topic]["title"] and field in JSON_SCHEMAS[topic]["properties"]
+        assert all(isinstance(m[field], int | float) for _, m in msgs[topic]) and counts[topic] > 1, value
+    assert by_kind["RawMessages"] <= set(schema_of)
+    view = layout["configById"]["3D!mcanview"]  # the 3D view follows a frame /tf draws, in the frame of the paths
+    frames = {tr.child_frame_id for _, tf in msgs["/tf"][:1] for tr in tf.transforms}
+    assert view["followTf"] in frames and {k.removeprefix("frame:") for k in view["transforms"]} <= frames
+    assert {m.frame_id for t in ("/path/estimate", "/path/truth") for _, m in msgs[t]} == {"map"}
+    assert {tr.parent_frame_id for _, tf in msgs["/tf"] for tr in tf.transforms} == {"map"}

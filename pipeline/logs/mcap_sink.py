@@ -2,9 +2,13 @@
 
 Times are Unix times (``log_time = publish_time = time_origin + step * dt``, ns). Positions
 are in the local frame ``map`` (origin and CRS in the ``run`` metadata). "Tick" below = every
-``logs.viewer_every``-th step and the last step; the viewer topics (transforms, fixes,
-metrics, images, ring drawing) are written at ticks (images: at the snapshots nearest to
-them), while ``/steps`` and ``/activity/values`` hold every step and every snapshot.
+``logs.viewer_every``-th step and the last step; metrics, images and the ring drawing are
+written at ticks (images: at the snapshots nearest to them). The vehicle's motion (``/tf``,
+``/location/*``) has a record at every step (at :data:`MOTION_HZ` of data time when steps are
+shorter: ``motion_every`` in the ``run`` metadata), so a viewer animates it smoothly, and the
+estimated path is written at every snapshot step (``logs.snapshot_every``, also at level
+``light``) and at the end of each block, ending at the pose of that step. ``/steps`` and
+``/activity/values`` hold every step and every snapshot.
 
 ======================  ==============================  ================================================
 topic                   schema                          content, rate
@@ -12,10 +16,11 @@ topic                   schema                          content, rate
 ``/steps``              protobuf ``mcan.StepBlock``     every per-step record, as arrays, one message
                                                         per block of <= 512 steps (the full data)
 ``/tf``                 ``foxglove.FrameTransforms``    ``map -> base_link`` (estimate) and
-                                                        ``map -> truth``, every tick
+                                                        ``map -> truth``, every step
 ``/path/truth``         ``foxglove.PosesInFrame``       ground-truth path (every tick), at step 0
-``/path/estimate``      ``foxglove.PosesInFrame``       estimated path so far, once per block
-``/location/estimate``  ``foxglove.LocationFix``        latitude/longitude, every tick (CRS known only)
+``/path/estimate``      ``foxglove.PosesInFrame``       estimated path so far (every tick, then the
+                                                        pose of the step), every snapshot step
+``/location/estimate``  ``foxglove.LocationFix``        latitude/longitude, every step (CRS known only)
 ``/location/truth``     ``foxglove.LocationFix``        same for the ground truth
 ``/metrics``            JSON ``mcan.Metrics``           error, headings, heading error, scale, v, w,
                                                         at ticks
@@ -41,6 +46,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import struct
 import warnings
 from pathlib import Path
 from typing import Any
@@ -48,6 +54,7 @@ from typing import Any
 import foxglove
 import numpy as np
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions, MCAPWriter
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
@@ -65,7 +72,8 @@ from mcan.tracker import TrackResult
 from pipeline.logs import pb
 from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status, heading_deg, wraps_edge
 
-__all__ = ["FRAMES", "JSON_SCHEMAS", "TOPICS", "McapSink", "decode_activity_block", "decode_step_block"]
+__all__ = ["FRAMES", "JSON_SCHEMAS", "MOTION_HZ", "TOPICS", "McapSink", "decode_activity_block", "decode_step_block",
+           "motion_every"]
 
 _COMPRESSION = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}
 #: Topics of every level, the extra ones of ``full`` (``{k}`` = sheet) and the map fixes.
@@ -115,6 +123,28 @@ _FRAME_ID = pb.field_number(RawImage, "frame_id")
 _DATA = pb.field_number(RawImage, "data")
 _ACT = {f.name: f.number for f in pb.ActivityBlock.DESCRIPTOR.fields}
 _LINE_POSE = pb.field_number(LinePrimitive, "pose")
+_TRANSFORMS = pb.field_number(FrameTransforms, "transforms")
+_TF_STAMP, _TF_TRANSLATION, _TF_ROTATION = (pb.field_number(FrameTransform, f)
+                                            for f in ("timestamp", "translation", "rotation"))
+#: ``parent_frame_id`` and ``child_frame_id`` of the two transforms of ``/tf``.
+_TF_FRAMES = tuple(pb.field_bytes(pb.field_number(FrameTransform, "parent_frame_id"), b"map")
+                   + pb.field_bytes(pb.field_number(FrameTransform, "child_frame_id"), child)
+                   for child in (b"base_link", b"truth"))
+_FIX_STAMP = pb.field_number(LocationFix, "timestamp")
+_FIX_FRAMES = tuple(pb.field_bytes(pb.field_number(LocationFix, "frame_id"), f) for f in (b"base_link", b"truth"))
+_LATLON = struct.Struct("<BdBd")  # latitude, longitude (doubles: wire type 1)
+_LAT_TAG, _LON_TAG = (pb.field_number(LocationFix, f) << 3 | 1 for f in ("latitude", "longitude"))
+_POSES_STAMP, _POSES = pb.field_number(PosesInFrame, "timestamp"), pb.field_number(PosesInFrame, "poses")
+_MAP_FRAME = pb.field_bytes(pb.field_number(PosesInFrame, "frame_id"), b"map")
+#: ``/tf`` and the map fixes have a record at every step, or at this rate of the data's time
+#: when its steps come faster (Hz).
+MOTION_HZ = 10.0
+
+
+def motion_every(dt: float) -> int:
+    """Steps between two records of ``/tf`` and ``/location/*``: 1, or the most steps that keep
+    :data:`MOTION_HZ` records per second of data time when a step is shorter than ``1 / MOTION_HZ`` s."""
+    return max(1, math.floor(1.0 / (MOTION_HZ * dt) + 1e-9)) if dt > 0 else 1
 #: (colour RGBA, thickness px) of the ring's curve and of its reference circle.
 _RING_STYLE = (((1.0, 0.45, 0.1, 1.0), 3.0), ((0.7, 0.7, 0.7, 0.8), 1.0))
 
@@ -123,7 +153,7 @@ def _line(color: tuple[float, float, float, float], width: float) -> bytes:
     """The fixed fields of a ring line (``LINE_STRIP``, thickness, colour): its pose and points follow."""
     line = LinePrimitive(type=LinePrimitive.LINE_STRIP, thickness=width, scale_invariant=True)
     line.color.r, line.color.g, line.color.b, line.color.a = color
-    return line.SerializeToString()
+    return bytes(line.SerializeToString())
 
 
 class McapSink:
@@ -147,7 +177,8 @@ class McapSink:
         self._meta: RunMeta | None = None
         self._ch: dict[str, foxglove.Channel] = {}
         self._to_lonlat: Any = None
-        self._path: list[np.ndarray] = []
+        self._path = bytearray()  # the estimated path's poses so far (at ticks), encoded
+        self._motion_every = 1
         self._ring_radius = 1.0
         self._ring_trig: tuple[np.ndarray, np.ndarray] | None = None
         self._ring_lines: list[bytes] = []
@@ -161,6 +192,8 @@ class McapSink:
     # ----------------------------------------------------------------------------------------
     def on_start(self, meta: RunMeta, drive: Drive) -> None:
         self._meta = meta
+        self._motion_every = motion_every(meta.dt)
+        self._path = bytearray()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._context = foxglove.Context()  # this file's own channels
         w = foxglove.open_mcap(self.path, allow_overwrite=True, context=self._context,
@@ -205,7 +238,8 @@ class McapSink:
             "drive": meta.drive_name, "model": meta.model, "recording_id": meta.recording_id,
             "n_steps": str(meta.n_steps), "dt_s": repr(meta.dt),
             "seed": "" if meta.seed is None else str(meta.seed), "level": meta.settings.level,
-            "snapshot_every": str(meta.settings.snapshot_every), "scales_m_per_neuron": json.dumps(list(meta.scales)),
+            "snapshot_every": str(meta.settings.snapshot_every), "viewer_every": str(meta.settings.viewer_every),
+            "motion_every": str(self._motion_every), "scales_m_per_neuron": json.dumps(list(meta.scales)),
             "size": str(meta.size), "ring_neurons": str(meta.ring_neurons),
             "frame": "map: x east, y north (m), origin = (origin_x, origin_y) in the drive's coordinates",
             "origin_x": repr(meta.origin[0]), "origin_y": repr(meta.origin[1]), "crs": meta.crs or "",
@@ -238,14 +272,11 @@ class McapSink:
             return
         ns = meta.step_ns(block.steps)
         self._add("/steps", int(ns[0]), _step_block(block, ns, len(meta.scales)))
-        k = meta.settings.viewer_every
-        tick = np.flatnonzero((block.steps % k == 0) | (block.steps == meta.n_steps))
-        self._ticks(block, ns, tick)
-        self._path.append(np.column_stack((block.est_x, block.est_y, block.est_heading))[tick])
-        path = np.concatenate(self._path)
-        if tick.size == 0 or tick[-1] != len(block) - 1:
-            path = np.vstack((path, [[block.est_x[-1], block.est_y[-1], block.est_heading[-1]]]))
-        self._poses("/path/estimate", int(ns[-1]), path[:, 0], path[:, 1], path[:, 2])
+        last = block.steps == meta.n_steps
+        self._motion(block, ns, np.flatnonzero((block.steps % self._motion_every == 0) | last))
+        tick = np.flatnonzero((block.steps % meta.settings.viewer_every == 0) | last)
+        self._metrics(block, ns, tick)
+        self._estimate_path(block, ns, tick)
         dumps = json.JSONEncoder(allow_nan=False, separators=(",", ":")).encode
         for e in block.events:
             self._add("/events", int(meta.step_ns(e.step)), dumps(
@@ -259,45 +290,70 @@ class McapSink:
         w.flush()
         self._steps_written = int(block.steps[-1])
 
-    def _ticks(self, b: StepBlock, ns: np.ndarray, tick: np.ndarray) -> None:
+    def _motion(self, b: StepBlock, ns: np.ndarray, at: np.ndarray) -> None:
+        """``/tf`` and the map fixes at the steps ``at`` (indices into the block)."""
         meta = self._meta
         assert meta is not None
-        tf = FrameTransforms()
-        est, tru = tf.transforms.add(parent_frame_id="map", child_frame_id="base_link"), tf.transforms.add(
-            parent_frame_id="map", child_frame_id="truth")
+        stamps = [pb.timestamp(_TF_STAMP, t) for t in ns[at].tolist()]
+        est, tru = _TF_FRAMES
+        pose = pb.planar_pose
+        for t, stamp, ex, ey, eh, tx, ty, th in zip(
+                ns[at].tolist(), stamps, b.est_x[at].tolist(), b.est_y[at].tolist(), b.est_heading[at].tolist(),
+                b.true_x[at].tolist(), b.true_y[at].tolist(), b.true_heading[at].tolist(), strict=True):
+            e = stamp + est + pose(_TF_TRANSLATION, _TF_ROTATION, ex, ey, eh)
+            r = stamp + tru + pose(_TF_TRANSLATION, _TF_ROTATION, tx, ty, th)
+            self._add("/tf", t, pb.field_bytes(_TRANSFORMS, e) + pb.field_bytes(_TRANSFORMS, r))
+        if self._to_lonlat is None or at.size == 0:
+            return
+        ox, oy = meta.origin
+        n = at.size
+        lon, lat = self._to_lonlat.transform(np.concatenate((b.est_x[at], b.true_x[at])) + ox,
+                                             np.concatenate((b.est_y[at], b.true_y[at])) + oy)
+        fixes = [pb.timestamp(_FIX_STAMP, t) for t in ns[at].tolist()]
+        for topic, frame, lo, la in (("/location/estimate", _FIX_FRAMES[0], lon[:n], lat[:n]),
+                                     ("/location/truth", _FIX_FRAMES[1], lon[n:], lat[n:])):
+            for t, stamp, x, y in zip(ns[at].tolist(), fixes, lo.tolist(), la.tolist(), strict=True):
+                self._add(topic, t, stamp + frame + _LATLON.pack(_LAT_TAG, y, _LON_TAG, x))
+
+    def _metrics(self, b: StepBlock, ns: np.ndarray, tick: np.ndarray) -> None:
+        """``/metrics`` at the ticks."""
+        meta = self._meta
+        assert meta is not None
         dumps = json.JSONEncoder(allow_nan=False, separators=(",", ":")).encode
         deg = 180.0 / math.pi
-        fix_e, fix_t = LocationFix(frame_id="base_link"), LocationFix(frame_id="truth")
-        lonlat = None
-        if self._to_lonlat is not None and tick.size:
-            ox, oy = meta.origin
-            xs = np.concatenate((b.est_x[tick], b.true_x[tick])) + ox
-            ys = np.concatenate((b.est_y[tick], b.true_y[tick])) + oy
-            lon, lat = self._to_lonlat.transform(xs, ys)
-            lonlat = np.column_stack((lon, lat)).tolist()
-        cols = (ns[tick].tolist(), b.steps[tick].tolist(), b.est_x[tick].tolist(), b.est_y[tick].tolist(),
-                b.est_heading[tick].tolist(), b.true_x[tick].tolist(), b.true_y[tick].tolist(),
-                b.true_heading[tick].tolist(), b.error[tick].tolist(), b.heading_error[tick].tolist(),
+        cols = (ns[tick].tolist(), b.steps[tick].tolist(), heading_deg(b.est_heading[tick]).tolist(),
+                heading_deg(b.true_heading[tick]).tolist(), b.error[tick].tolist(), b.heading_error[tick].tolist(),
                 b.scale_index[tick].tolist(), b.v[tick].tolist(), b.w[tick].tolist())
-        n = tick.size
-        for i, (t, step, ex, ey, eh, tx, ty, th, err, herr, sc, v, w) in enumerate(zip(*cols, strict=True)):
-            for tr, x, y, h in ((est, ex, ey, eh), (tru, tx, ty, th)):
-                tr.timestamp.FromNanoseconds(t)
-                tr.translation.x, tr.translation.y = x, y
-                tr.rotation.z, tr.rotation.w = math.sin(0.5 * h), math.cos(0.5 * h)
-            self._add("/tf", t, tf.SerializeToString())
+        for t, step, eh, th, err, herr, sc, v, w in zip(*cols, strict=True):
             moved = sc >= 0
             self._add("/metrics", t, dumps({
-                "step": step, "error_m": err, "heading_deg": float(heading_deg(eh)),
-                "true_heading_deg": float(heading_deg(th)),
+                "step": step, "error_m": err, "heading_deg": eh, "true_heading_deg": th,
                 "heading_error_deg": herr * deg, "scale_index": sc, "scale_m": meta.scales[sc] if moved else 0.0,
                 "v": v if moved else 0.0, "w": w if moved else 0.0}).encode())
-            if lonlat is not None:
-                for fix, topic, (lon, lat) in ((fix_e, "/location/estimate", lonlat[i]),
-                                               (fix_t, "/location/truth", lonlat[n + i])):
-                    fix.timestamp.FromNanoseconds(t)
-                    fix.latitude, fix.longitude = lat, lon
-                    self._add(topic, t, fix.SerializeToString())
+
+    def _estimate_path(self, b: StepBlock, ns: np.ndarray, tick: np.ndarray) -> None:
+        """``/path/estimate`` at every snapshot step and at the block's end: the poses of the ticks
+        so far, then the pose of that step."""
+        meta = self._meta
+        assert meta is not None
+        at = (b.steps % meta.settings.snapshot_every == 0) | (b.steps == meta.n_steps)
+        at[-1] = True
+        is_tick = np.zeros(len(b), bool)
+        is_tick[tick] = True
+        blob = pb.poses_blob(_POSES, b.est_x, b.est_y, b.est_heading)
+        size = len(blob) // len(b)  # every pose record has the same length
+        done = 0  # ticks already in the path
+        ticks = tick.tolist()
+        for i in np.flatnonzero(at).tolist():
+            while done < len(ticks) and ticks[done] <= i:
+                j = ticks[done]
+                self._path += blob[j * size : (j + 1) * size]
+                done += 1
+            t = int(ns[i])
+            tail = b"" if is_tick[i] else blob[i * size : (i + 1) * size]
+            self._add("/path/estimate", t, pb.timestamp(_POSES_STAMP, t) + _MAP_FRAME + self._path + tail)
+        for j in ticks[done:]:  # none: the block's last pose is a path step
+            self._path += blob[j * size : (j + 1) * size]
 
     def _snapshot(self, snap: Snapshot) -> None:
         meta = self._meta

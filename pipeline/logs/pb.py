@@ -3,7 +3,9 @@
 The pure-Python protobuf API builds one object per element, which for a 361-point line or a
 500-pose path costs far more than the tracker step it describes. The encoders here write the
 standard wire format directly (field numbers are read from the official descriptors, so they
-cannot drift); the tests decode every message with the official classes.
+cannot drift, except those of ``foxglove.Vector3``/``Point3``/``Quaternion`` and
+``google.protobuf.Timestamp``, fixed for good); the tests decode every message with the official
+classes.
 
 Project messages (schemas embedded in the MCAP, so Foxglove, Rerun and ``mcap_protobuf``
 decode them without any generated code):
@@ -28,12 +30,14 @@ decode them without any generated code):
 from __future__ import annotations
 
 import functools
+import math
 import struct
 from typing import Any
 
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.message import Message
+from google.protobuf.timestamp_pb2 import Timestamp
 
 __all__ = [
     "ACTIVITY_FIELDS",
@@ -44,8 +48,10 @@ __all__ = [
     "field_bytes",
     "field_number",
     "packed",
+    "planar_pose",
     "points_blob",
     "poses_blob",
+    "timestamp",
     "varint",
 ]
 
@@ -208,3 +214,32 @@ def poses_blob(field: int, x: np.ndarray, y: np.ndarray, heading: np.ndarray) ->
     out[:, 2 : 2 + p] = pos_rec
     out[:, 2 + p :] = ori_rec
     return out.tobytes()
+
+
+@functools.lru_cache(maxsize=4096)
+def _seconds(sec: int) -> bytes:
+    return b"\x08" + _varint(sec)  # google.protobuf.Timestamp.seconds = 1 (varint)
+
+
+def timestamp(number: int, ns: int) -> bytes:
+    """Field ``number``: a ``google.protobuf.Timestamp`` of ``ns`` ns since the Unix epoch
+    (``seconds`` = 1, ``nanos`` = 2; zero parts left out, as protobuf writes them)."""
+    sec, nanos = divmod(int(ns), 1_000_000_000)
+    if sec < 0:  # before 1970: a 10-byte varint, left to protobuf
+        stamp = Timestamp()
+        stamp.FromNanoseconds(int(ns))
+        return field_bytes(number, stamp.SerializeToString())
+    body = (_seconds(sec) if sec else b"") + (b"\x10" + varint(nanos) if nanos else b"")
+    return field_bytes(number, body)
+
+
+_PLANAR = struct.Struct("<BBBdBdBBBdBd")
+
+
+def planar_pose(translation: int, rotation: int, x: float, y: float, heading: float) -> bytes:
+    """A planar pose as two sub-message fields: ``translation`` (``foxglove.Vector3`` x, y; z = 0
+    left out) and ``rotation`` (``foxglove.Quaternion`` about z: z = sin(h / 2), w = cos(h / 2);
+    x = y = 0 left out). ``heading`` in rad, counter-clockwise from east."""
+    half = 0.5 * heading
+    return _PLANAR.pack(translation << 3 | 2, 18, 1 << 3 | 1, x, 2 << 3 | 1, y,
+                        rotation << 3 | 2, 18, 3 << 3 | 1, math.sin(half), 4 << 3 | 1, math.cos(half))
