@@ -79,13 +79,12 @@ from typing import Any, Protocol
 
 import numba
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
-from mcan.drive import validate_velocities
 from mcan.errors import ConfigError, NetworkCollapseError, TrajectoryError
 from mcan.network import _support_1d
 from mcan.params import NetworkParams
-from mcan.tracker import Pose, Tracker, TrackerConfig, TrackResult
+from mcan.tracker import Pose, Tracker, TrackerBase, TrackerConfig
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -600,7 +599,7 @@ def _run_steps(
 # --------------------------------------------------------------------------------------------
 # the tracker
 # --------------------------------------------------------------------------------------------
-class AuthorsTracker:
+class AuthorsTracker(TrackerBase):
     """Streaming and batch tracker with the authors' update; the interface of :class:`~mcan.tracker.Tracker`.
 
     Parameters
@@ -621,6 +620,8 @@ class AuthorsTracker:
     NetworkCollapseError
         If a network's activity vanishes during a drive (carries the step).
     """
+
+    _what = "reference tracker"
 
     def __init__(self, config: TrackerConfig | None = None, *, changes: ReferenceChanges | None = None,
                  x0: float = 0.0, y0: float = 0.0, heading0: float = 0.0) -> None:
@@ -660,31 +661,6 @@ class AuthorsTracker:
         self._t = 0
         self._pose = Pose(float(x0), float(y0), float(heading0), 0)
 
-    @property
-    def steps_done(self) -> int:
-        """Number of steps fed since the last reset."""
-        return self._t
-
-    @property
-    def pose(self) -> Pose:
-        """The current estimate."""
-        return self._pose
-
-    @property
-    def sheet_activity(self) -> FloatArray:
-        """Copy of the sheets' activity, shape ``(n_scales, N, N)`` (rows = y, columns = x)."""
-        return self._sheets.copy()
-
-    @property
-    def ring_activity(self) -> FloatArray:
-        """Copy of the ring's activity, shape ``(ring_neurons,)``."""
-        return self._ring.copy()
-
-    @property
-    def wraps(self) -> IntArray:
-        """Wraparound counts, shape ``(n_scales, 2)`` (x = columns, y = rows)."""
-        return self._wraps.copy()
-
     def _advance(self, v: FloatArray, w: FloatArray, out: dict[str, NDArray[Any]], offset: int) -> None:
         cfg = self.config
         sl = slice(offset, offset + v.size)
@@ -699,46 +675,6 @@ class AuthorsTracker:
             raise NetworkCollapseError(f"the {net} activity collapsed (all zero or not finite) at step {failed} "
                                        "(reference dynamics)", step=int(failed), network=net)
         self._t += v.size
-        last = offset + v.size - 1
-        self._pose = Pose(float(out["x"][last]), float(out["y"][last]), float(out["h"][last]),
-                          int(out["scale"][last]))
-
-    def step(self, v: float, w: float) -> Pose:
-        """Feed one odometry sample (``v`` m/step, negative while reversing; ``w`` rad/step); returns the
-        new estimate."""
-        va, wa = validate_velocities([v], [w], what=f"reference tracker step {self._t}")
-        self._advance(va, wa, _buffers(1, self._m), 0)
-        return self._pose
-
-    def run(self, v: ArrayLike, w: ArrayLike, *, snapshot_every: int = 0,
-            on_snapshot: Any = None) -> TrackResult:
-        """Track a drive from the current state (see :meth:`mcan.tracker.Tracker.run`).
-
-        ``on_snapshot(t, tracker)`` is called after steps ``t = 0, k, 2k, ...`` when
-        ``snapshot_every = k > 0``. Returns the estimates with the start pose at index 0.
-        """
-        va, wa = validate_velocities(v, w, what="reference tracker input")
-        out = _buffers(va.size, self._m)
-        start = self._pose
-        if snapshot_every > 0 and on_snapshot is not None:
-            pos = 0
-            for end in range(1, va.size + 1, int(snapshot_every)):
-                self._advance(va[pos:end], wa[pos:end], out, pos)
-                on_snapshot(end - 1, self)
-                pos = end
-            if pos < va.size:
-                self._advance(va[pos:], wa[pos:], out, pos)
-        else:
-            self._advance(va, wa, out, 0)
-        return TrackResult(
-            x=np.concatenate(([start.x], out["x"])), y=np.concatenate(([start.y], out["y"])),
-            heading=np.concatenate(([start.heading], out["h"])), scale_index=out["scale"], wraps=out["wraps"],
-        )
-
-
-def _buffers(t: int, m: int) -> dict[str, NDArray[Any]]:
-    return {"x": np.empty(t), "y": np.empty(t), "h": np.empty(t), "scale": np.empty(t, dtype=np.int8),
-            "wraps": np.empty((t, m, 2), dtype=np.int32)}
 
 
 def make_tracker(config: TrackerConfig, dynamics: str = "mcan",

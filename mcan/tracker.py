@@ -51,7 +51,8 @@ class InputRangeError(TrajectoryError):
     """Odometry outside the tracker's operating envelope (speed or turn per step too large)."""
 
 
-__all__ = ["ActivityRecord", "InputRangeError", "Pose", "RecordedRun", "TrackResult", "Tracker", "TrackerConfig"]
+__all__ = ["ActivityRecord", "InputRangeError", "Pose", "RecordedRun", "TrackResult", "Tracker", "TrackerBase",
+           "TrackerConfig"]
 
 #: Default parameters of the 2-D sheets and the head-direction ring (see conf/network/ for the
 #: tuned sets and how they were produced).
@@ -405,7 +406,135 @@ def _run_steps(
     return 0, -1
 
 
-class Tracker:
+class TrackerBase:
+    """State accessors and the streaming / batch drivers shared by :class:`Tracker` and
+    :class:`mcan.authors.AuthorsTracker`.
+
+    A subclass holds its state in ``_sheets`` (``(n_scales, N, N)``), ``_ring`` (the ring's
+    activity, any shape holding ``ring_neurons`` values), ``_wraps`` (``(n_scales, 2)``), ``_t``
+    (steps since the last reset), ``_pose`` and ``_m`` (number of sheets), and implements
+    :meth:`check_input` (odometry in) and :meth:`_advance` (the compiled steps).
+    """
+
+    config: TrackerConfig
+    _sheets: FloatArray
+    _ring: FloatArray
+    _wraps: NDArray[np.int64]
+    _t: int
+    _pose: Pose
+    _m: int
+    #: Name of the tracker in input errors.
+    _what = "tracker"
+
+    @property
+    def steps_done(self) -> int:
+        """Number of steps fed since the last reset."""
+        return self._t
+
+    @property
+    def pose(self) -> Pose:
+        """The current estimate."""
+        return self._pose
+
+    @property
+    def sheet_activity(self) -> FloatArray:
+        """Copy of the sheets' activity, shape ``(n_scales, N, N)`` (rows = y, columns = x)."""
+        return self._sheets.copy()
+
+    @property
+    def ring_activity(self) -> FloatArray:
+        """Copy of the head-direction ring's activity, shape ``(ring_neurons,)``."""
+        return np.array(self._ring, dtype=np.float64).reshape(-1)
+
+    @property
+    def wraps(self) -> NDArray[np.int64]:
+        """Wraparound buffers, shape ``(n_scales, 2)`` (x = columns, y = rows)."""
+        return self._wraps.copy()
+
+    def check_input(self, v: ArrayLike, w: ArrayLike, *, what: str = "tracker input",
+                    first_step: int = 0) -> tuple[FloatArray, FloatArray]:
+        """Check odometry (``v`` m/step, ``w`` rad/step); returns them as float64 arrays."""
+        return validate_velocities(v, w, what=what)
+
+    def _advance(self, v: FloatArray, w: FloatArray, out: dict[str, NDArray[Any]], offset: int) -> None:
+        """Run the compiled steps on ``v, w``, writing outputs from ``offset`` (raises on a collapse)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def _buffers(t: int, m: int) -> dict[str, NDArray[Any]]:
+        return {
+            "x": np.empty(t), "y": np.empty(t), "h": np.empty(t),
+            "scale": np.empty(t, dtype=np.int8), "wraps": np.empty((t, m, 2), dtype=np.int32),
+        }
+
+    @staticmethod
+    def _pose_at(out: dict[str, NDArray[Any]], i: int) -> Pose:
+        return Pose(float(out["x"][i]), float(out["y"][i]), float(out["h"][i]), int(out["scale"][i]))
+
+    def step(self, v: float, w: float) -> Pose:
+        """Feed one odometry sample (``v`` m/step, negative while reversing; ``w`` rad/step) and return
+        the new estimate."""
+        va, wa = self.check_input([v], [w], what=f"{self._what} step", first_step=self._t)
+        out = self._buffers(1, self._m)
+        self._advance(va, wa, out, 0)
+        self._pose = self._pose_at(out, 0)
+        return self._pose
+
+    def run(
+        self,
+        v: ArrayLike,
+        w: ArrayLike,
+        *,
+        snapshot_every: int = 0,
+        on_snapshot: Callable[[int, Any], None] | None = None,
+    ) -> TrackResult:
+        """Track a whole drive from the current state.
+
+        Parameters
+        ----------
+        v, w:
+            Per-step speed (m/step, negative while reversing) and heading change (rad/step).
+        snapshot_every:
+            If > 0 and ``on_snapshot`` is given, call ``on_snapshot(t, tracker)`` after steps
+            ``t = 0, k, 2k, ...`` (the tracker's activity properties then hold the state after
+            step ``t``).
+
+        Returns
+        -------
+        TrackResult
+            Estimates with the pose before the first step at index 0.
+        """
+        va, wa = self.check_input(v, w, what=f"{self._what} input", first_step=self._t)
+        t_total = va.size
+        out = self._buffers(t_total, self._m)
+        start = self._pose
+        if snapshot_every > 0 and on_snapshot is not None:
+            pos = 0
+            for end in range(1, t_total + 1, int(snapshot_every)):  # snapshots after steps 0, k, 2k, ...
+                self._advance(va[pos:end], wa[pos:end], out, pos)
+                self._pose = self._pose_at(out, end - 1)
+                on_snapshot(end - 1, self)
+                pos = end
+            if pos < t_total:
+                self._advance(va[pos:], wa[pos:], out, pos)
+        else:
+            self._advance(va, wa, out, 0)
+        self._pose = self._pose_at(out, t_total - 1)
+        return self._result(start, out, t_total)
+
+    @staticmethod
+    def _result(start: Pose, out: dict[str, NDArray[Any]], count: int) -> TrackResult:
+        """The first ``count`` steps of ``out`` after the start pose."""
+        return TrackResult(
+            x=np.concatenate(([start.x], out["x"][:count])),
+            y=np.concatenate(([start.y], out["y"][:count])),
+            heading=np.concatenate(([start.heading], out["h"][:count])),
+            scale_index=out["scale"][:count],
+            wraps=out["wraps"][:count],
+        )
+
+
+class Tracker(TrackerBase):
     """Streaming and batch trajectory tracker built from a :class:`TrackerConfig`.
 
     Parameters
@@ -586,31 +715,6 @@ class Tracker:
         self._t = 0
         self._pose = Pose(float(x0), float(y0), float(heading0), 0)
 
-    @property
-    def steps_done(self) -> int:
-        """Number of steps fed since the last reset."""
-        return self._t
-
-    @property
-    def pose(self) -> Pose:
-        """The current estimate."""
-        return self._pose
-
-    @property
-    def sheet_activity(self) -> FloatArray:
-        """Copy of the sheets' activity, shape ``(n_scales, N, N)`` (rows = y, columns = x)."""
-        return self._sheets.copy()
-
-    @property
-    def ring_activity(self) -> FloatArray:
-        """Copy of the head-direction ring's activity, shape ``(ring_neurons,)``."""
-        return np.array(self._ring[0])
-
-    @property
-    def wraps(self) -> NDArray[np.int64]:
-        """Wraparound buffers, shape ``(n_scales, 2)`` (x = columns, y = rows)."""
-        return self._wraps.copy()
-
     # ----------------------------------------------------------------------------------------
     def _call(self, v: FloatArray, w: FloatArray, out: dict[str, NDArray[Any]], offset: int,
               every: int = 0, rec: ActivityRecord | None = None, slot: int = 0) -> tuple[int, int]:
@@ -645,76 +749,6 @@ class Tracker:
         status, step = self._call(v, w, out, offset)
         if status != 0:
             raise self._collapse(status, step)
-
-    @staticmethod
-    def _buffers(t: int, m: int) -> dict[str, NDArray[Any]]:
-        return {
-            "x": np.empty(t), "y": np.empty(t), "h": np.empty(t),
-            "scale": np.empty(t, dtype=np.int8), "wraps": np.empty((t, m, 2), dtype=np.int32),
-        }
-
-    def step(self, v: float, w: float) -> Pose:
-        """Feed one odometry sample (``v`` m/step, negative while reversing; ``w`` rad/step) and return
-        the new estimate."""
-        va, wa = self.check_input([v], [w], what="tracker step", first_step=self._t)
-        out = self._buffers(1, self._m)
-        self._advance(va, wa, out, 0)
-        self._pose = Pose(float(out["x"][0]), float(out["y"][0]), float(out["h"][0]), int(out["scale"][0]))
-        return self._pose
-
-    def run(
-        self,
-        v: ArrayLike,
-        w: ArrayLike,
-        *,
-        snapshot_every: int = 0,
-        on_snapshot: Callable[[int, Tracker], None] | None = None,
-    ) -> TrackResult:
-        """Track a whole drive from the current state.
-
-        Parameters
-        ----------
-        v, w:
-            Per-step speed (m/step) and heading change (rad/step).
-        snapshot_every:
-            If > 0 and ``on_snapshot`` is given, call ``on_snapshot(t, tracker)`` after steps
-            ``t = 0, k, 2k, ...`` (the tracker's activity properties then hold the state after
-            step ``t``).
-
-        Returns
-        -------
-        TrackResult
-            Estimates with the pose before the first step at index 0.
-        """
-        va, wa = self.check_input(v, w, what="tracker input", first_step=self._t)
-        t_total = va.size
-        out = self._buffers(t_total, self._m)
-        start = self._pose
-        if snapshot_every > 0 and on_snapshot is not None:
-            pos = 0
-            for end in range(1, t_total + 1, int(snapshot_every)):  # snapshots after steps 0, k, 2k, ...
-                self._advance(va[pos:end], wa[pos:end], out, pos)
-                i = end - 1
-                self._pose = Pose(float(out["x"][i]), float(out["y"][i]), float(out["h"][i]), int(out["scale"][i]))
-                on_snapshot(i, self)
-                pos = end
-            if pos < t_total:
-                self._advance(va[pos:], wa[pos:], out, pos)
-        else:
-            self._advance(va, wa, out, 0)
-        self._pose = Pose(float(out["x"][-1]), float(out["y"][-1]), float(out["h"][-1]), int(out["scale"][-1]))
-        return self._result(start, out, t_total)
-
-    @staticmethod
-    def _result(start: Pose, out: dict[str, NDArray[Any]], count: int) -> TrackResult:
-        """The first ``count`` steps of ``out`` after the start pose."""
-        return TrackResult(
-            x=np.concatenate(([start.x], out["x"][:count])),
-            y=np.concatenate(([start.y], out["y"][:count])),
-            heading=np.concatenate(([start.heading], out["h"][:count])),
-            scale_index=out["scale"][:count],
-            wraps=out["wraps"][:count],
-        )
 
     def run_recorded(self, v: ArrayLike, w: ArrayLike, *, every: int, window: int) -> RecordedRun:
         """Track like :meth:`run` and record the activity inside the compiled loop.
@@ -760,8 +794,7 @@ class Tracker:
                 error = self._collapse(status, step)
                 break
         if done:
-            i = done - 1
-            self._pose = Pose(float(out["x"][i]), float(out["y"][i]), float(out["h"][i]), int(out["scale"][i]))
+            self._pose = self._pose_at(out, done - 1)
         count = (t_start + done) // every - first
         return RecordedRun(self._result(start, out, done), rec if count == len(rec) else rec.head(count), error)
 

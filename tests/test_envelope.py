@@ -23,7 +23,7 @@ def multi() -> Tracker:
 def test_speed_beyond_the_range_is_refused_naming_step_value_and_range(multi: Tracker) -> None:
     v = np.full(100, 10.0)
     v[37] = 100.0
-    msg = r"straight: step 37: v = 100 m/step is outside the tracker's speed range \[0, 20\] m/step \(max_speed = 20\)"
+    msg = r"straight: step 37: v = 100 m/step is outside the tracker's speed range \[-20, 20\] m/step \(max_speed = 20\)"
     with pytest.raises(InputRangeError, match=msg) as info:
         multi.check_input(v, np.zeros(100), what="straight")
     assert isinstance(info.value, MCANError)
@@ -92,7 +92,7 @@ def test_a_network_that_follows_less_narrows_the_envelope_by_name() -> None:
     """A 16 x 16 sheet cannot follow 20 neurons per step: the range is what it follows, and says so."""
     tr = Tracker(TrackerConfig(scales=(1.0,), size=16))
     assert 1.0 < tr.speed_limit < 20.0
-    with pytest.raises(InputRangeError, match=r"speed range \[0, [\d.]+\] m/step \(the sheets follow at most "
+    with pytest.raises(InputRangeError, match=r"speed range \[-[\d.]+, [\d.]+\] m/step \(the sheets follow at most "
                                               r"[\d.]+ m/step; max_speed = 20\)"):
         tr.check_input([tr.speed_limit * 1.01], [0.0])
     res = tr.run(np.full(50, tr.speed_limit), np.zeros(50))
@@ -152,7 +152,7 @@ def test_pipeline_refuses_a_drive_beyond_the_range_before_tracking(tmp_path: Pat
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose(config_name="config", overrides=over)
     with pytest.raises(InputRangeError, match=r"drive helsinki/0 \(.*\), \w+ tracker: step \d+: v = [\d.]+ m/step is "
-                                              r"outside the tracker's speed range \[0, 5\] m/step"):
+                                              r"outside the tracker's speed range \[-5, 5\] m/step"):
         run(cfg, tmp_path / "run")
     assert not list((tmp_path / "run").rglob("estimates/*/*/*.parquet"))
 
@@ -176,7 +176,7 @@ def test_both_trackers_track_every_speed_up_to_what_the_sheet_represents(kind: s
         res = tr.run(np.full(100, vmax), np.zeros(100))
         assert np.all(np.diff(res.x) > 0), vmax  # every step decoded forwards
         assert res.x[-1] == pytest.approx(100 * vmax, rel=0.01) and abs(res.y[-1]) < 0.01 * 100 * vmax, vmax
-    with pytest.raises(InputRangeError, match=rf"outside .*\[0, {limit:.6g}\] m/step \(the largest sheet, .* "
+    with pytest.raises(InputRangeError, match=rf"outside .*\[-{limit:.6g}, {limit:.6g}\] m/step \(the largest sheet, .* "
                                               r"represents at most"):
         top.run(np.full(10, limit + 0.5), np.zeros(10))
     from test_pipeline import TINY, cfg_of
