@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 ARGS   ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install run test test-all bench sweep sweep-grid reproduce tune lint clean ui screenshots
+.PHONY: help install run test test-all bench sweep sweep-grid reproduce tune lint clean ui screenshots compare
 
 help:  ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-12s %s\n", $$1, $$2}'
@@ -51,6 +51,9 @@ ui: $(STAMP)  ## MLflow UI of the tracking store on 127.0.0.1:5000; prints the U
 
 screenshots: $(STAMP)  ## render a demo recording in Rerun's web viewer (headless Chromium) -> docs/rerun_layout.png
 	$(PY) -m pipeline.logs.screenshots --docs $(ARGS)
+
+compare: $(STAMP)  ## runs side by side in Rerun: A=<run folder> B=<run folder> [DRIVE=<name>] [OUT=outputs/compare.rrd] (more runs: ARGS=...)
+	$(PY) -m pipeline.logs compare $(A) $(B) $(ARGS) $(if $(DRIVE),--drive '$(DRIVE)') -o '$(or $(OUT),outputs/compare.rrd)'
 
 lint: $(STAMP)  ## ruff and mypy
 	$(VENV)/bin/ruff check mcan pipeline tests bench hydra_plugins
