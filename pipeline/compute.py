@@ -35,7 +35,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from types import FrameType
-from typing import Any, TypeVar
+from typing import Any, Generic, TypeVar
 
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
@@ -47,6 +47,7 @@ __all__ = [
     "BACKENDS",
     "LAUNCHERS",
     "LauncherReachable",
+    "Shared",
     "check_compute",
     "check_compute_reachable",
     "check_launcher",
@@ -55,6 +56,7 @@ __all__ = [
     "n_workers",
     "ray_connect",
     "ray_disconnect",
+    "shared",
 ]
 
 log = logging.getLogger("pipeline")
@@ -152,6 +154,80 @@ def map_tasks(
             done()
         return out
     return _map_local(n, fn, context, tasks, order, done)
+
+
+# ------------------------------------------------------------------------------------------
+# one large object for every task
+# ------------------------------------------------------------------------------------------
+_SHARED: dict[str, Any] = {}  # per process: the shared objects already loaded, by key (the latest few)
+_SHARED_KEEP = 2
+
+
+class Shared(Generic[T]):
+    """A handle to an object that every task of a map reads, loaded once per process.
+
+    The local workers get the context anew with every task, and a Ray task deserialises its
+    arguments for every call; a large object (a street network) in the context would be sent
+    and rebuilt per task, and whatever a library caches on it lost. The handle is small: it
+    names a pickle file (local workers) or an object in Ray's object store, which
+    :meth:`get` loads on first use in a process and keeps for the tasks after it. Made by
+    :func:`shared`.
+    """
+
+    def __init__(self, key: str, path: str | None = None, ref: Any = None) -> None:
+        self.key, self.path, self.ref = key, path, ref
+
+    def get(self) -> T:
+        """The object (the caller's own one in the calling process)."""
+        if self.key not in _SHARED:
+            if self.ref is not None:
+                import ray
+
+                obj = ray.get(self.ref)
+            elif self.path is not None:
+                import pickle
+
+                with Path(self.path).open("rb") as fh:
+                    obj = pickle.load(fh)
+            else:
+                raise RuntimeError(f"shared object {self.key} is only in the process that made it")
+            while len(_SHARED) >= _SHARED_KEEP:
+                _SHARED.pop(next(iter(_SHARED)))
+            _SHARED[self.key] = obj
+        return _SHARED[self.key]  # type: ignore[no-any-return]
+
+
+@contextmanager
+def shared(compute: ComputeConf, obj: T, n_tasks: int) -> Iterator[Shared[T]]:
+    """A :class:`Shared` handle to ``obj`` for the ``n_tasks`` tasks of one :func:`map_tasks` call.
+
+    ``compute=ray``: ``obj`` is put in the object store once. Local workers: it is pickled to a
+    temporary file once, removed on exit. In one process (``compute.n_jobs=1`` or a single
+    task): nothing is copied, the tasks get ``obj`` itself.
+    """
+    import uuid
+
+    key = uuid.uuid4().hex
+    _SHARED[key] = obj
+    path: str | None = None
+    try:
+        if compute.backend == "ray":
+            import ray
+
+            ray_connect(compute.address)
+            yield Shared(key, ref=ray.put(obj))
+            return
+        if n_workers(compute, n_tasks) > 1:
+            import pickle
+
+            fd, path = tempfile.mkstemp(prefix="mcan-shared-", suffix=".pickle")
+            with os.fdopen(fd, "wb") as fh:
+                pickle.dump(obj, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        yield Shared(key, path=path)
+    finally:
+        _SHARED.pop(key, None)
+        if path is not None:
+            Path(path).unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------------------------------------
@@ -472,7 +548,8 @@ def check_compute_reachable(cfg: Config) -> None:
     ConfigError
         The address answers with nothing, or with something other than Ray (within seconds).
     """
-    if cfg.compute.backend == "ray" and {"track", "tune"} & set(cfg.stages):
+    if cfg.compute.backend == "ray" and ({"track", "tune"} & set(cfg.stages)
+                                         or ("generate" in cfg.stages and "city" in cfg.data.sources)):
         ray_connect(cfg.compute.address)
 
 

@@ -15,27 +15,86 @@ sample, ``stamp_ns`` the stamps themselves (and ``log_time_ns`` the bag's record
 A sequence or city whose files are absent is reported as skipped, not an error. The stage
 writes ``data/index.csv`` (one row per drive: dataset, drive, file, steps, distance_m,
 source) and ``data/skipped.csv``.
+
+City drives are the dear ones (a car simulated at 20 Hz on the street graph): each is one task
+of :func:`city_drive`, fanned out over the ``compute`` backend (:mod:`pipeline.compute`) as the
+track stage's drives are. Drive ``i`` depends on ``seed`` and ``i`` only (its own random
+streams, :mod:`pipeline.csn.generate`), the street network reaches every worker once
+(:func:`pipeline.compute.shared`), and the run's process writes the files by drive number once
+every drive is made: the files are the same bytes whatever the backend and the worker count, and
+a stop or an error while the drives are made leaves no drive file.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import pandas as pd
+from numpy.typing import NDArray
 
 from mcan.drive import Drive
+from mcan.errors import MCANError
 from mcan.io import load_kitti_drive, load_paper_drive, paper_city_files, write_drive
 from mcan.io.paper import path_index
 from mcan.vehicle import BicycleParams
-from pipeline.common import INDEX, StageError, log, safe_name, write_csv_atomic
+from pipeline.common import INDEX, StageError, log, progress, safe_name, write_csv_atomic
+from pipeline.compute import Shared, map_tasks, shared
 from pipeline.schema import Config
 
-__all__ = ["generate"]
+if TYPE_CHECKING:
+    from pipeline.csn import OdometryNoise, StreetNetwork
+
+__all__ = ["CityContext", "city_drive", "generate"]
+
+
+@dataclass(frozen=True)
+class CityContext:
+    """What every city-drive task shares (small: the network travels as a :class:`Shared` handle).
+
+    Attributes
+    ----------
+    net:
+        The street network.
+    length_m:
+        Target length of each drive (m).
+    dt:
+        Output step (s).
+    seed:
+        The run's seed; drive ``i`` draws from ``default_rng([seed, i, 0])`` and ``[seed, i, 1]``.
+    vehicle:
+        Car and controller parameters.
+    noise:
+        Odometry noise, ``None`` for clean odometry.
+    """
+
+    net: Shared[StreetNetwork]
+    length_m: float
+    dt: float
+    seed: int
+    vehicle: BicycleParams
+    noise: OdometryNoise | None
+
+
+def city_drive(ctx: CityContext, index: int) -> tuple[Drive, dict[str, NDArray[np.float64]]]:
+    """Make city drive number ``index`` (a task: runs in a worker, prints nothing)."""
+    from pipeline.csn import generate_drive
+
+    return generate_drive(ctx.net.get(), index=index, length_m=ctx.length_m, dt=ctx.dt, seed=ctx.seed,
+                          vehicle=ctx.vehicle, noise=ctx.noise)
+
+
+def _task_error(exc: MCANError) -> MCANError:
+    """The task's own error: Ray hands it back wrapped, its message followed by the remote traceback."""
+    cause = getattr(exc, "cause", None)
+    return cause if isinstance(cause, MCANError) else exc
 
 
 def _city_drives(cfg: Config, run_dir: Path) -> list[dict[str, Any]]:
-    from pipeline.csn import OdometryNoise, load_street_network, write_city_drives
+    from pipeline.csn import OdometryNoise, load_street_network
+    from pipeline.csn.generate import write_drives_folder
 
     c = cfg.city
     net = load_street_network(
@@ -43,12 +102,16 @@ def _city_drives(cfg: Config, run_dir: Path) -> list[dict[str, Any]]:
         cache_dir=Path(c.cache_dir) if c.cache_dir else None, allow_download=c.allow_download,
     )
     noise = OdometryNoise(**vars(cfg.data.noise))
-    vehicle = BicycleParams(**vars(cfg.data.vehicle))
+    n = cfg.data.n_drives
+    with shared(cfg.compute, net, n) as net_ref, progress(cfg, n, f"generate {c.name}") as bar:
+        ctx = CityContext(net=net_ref, length_m=cfg.data.length_km * 1000.0, dt=cfg.data.dt, seed=cfg.seed,
+                          vehicle=BicycleParams(**vars(cfg.data.vehicle)), noise=None if noise.is_zero else noise)
+        try:
+            drives = map_tasks(cfg.compute, city_drive, ctx, list(range(n)), on_done=bar.advance)
+        except MCANError as exc:
+            raise _task_error(exc) from None
     out = run_dir / "data" / c.name
-    rows = write_city_drives(
-        net, out, n=cfg.data.n_drives, length_m=cfg.data.length_km * 1000.0, dt=cfg.data.dt, seed=cfg.seed,
-        vehicle=vehicle, noise=None if noise.is_zero else noise, plot=cfg.data.plot_map,
-    )
+    rows = write_drives_folder(net, out, drives, plot=cfg.data.plot_map)
     files = sorted((out / "drives").glob("*.parquet"))
     if len(files) != len(rows):
         raise StageError(f"generate: expected {len(rows)} drive files in {out / 'drives'}, found {len(files)}")

@@ -18,7 +18,10 @@ Output folder of :func:`write_city_drives`::
 
 All drives are generated in memory first; files are then written one by one, each via a
 temporary file and a rename, so an error never leaves a half-written or corrupted file and
-earlier outputs stay intact.
+earlier outputs stay intact. The pipeline's ``generate`` stage (:mod:`pipeline.generate`) makes
+the drives with :func:`generate_drive` on the ``compute`` backend's workers and writes them with
+:func:`write_drives_folder`; as each drive depends on ``seed`` and its index only, the files are
+the same bytes whatever ran them.
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ __all__ = [
     "generate_drives",
     "summarize_drive",
     "write_city_drives",
+    "write_drives_folder",
 ]
 
 #: Extra route length planned beyond the target, to absorb the vehicle cutting corners.
@@ -284,10 +288,30 @@ def write_city_drives(
     list of dict
         The summary rows (also written to ``summary.csv``).
     """
-    out = Path(out_dir)
     drives = generate_drives(
         net, n=n, length_m=length_m, dt=dt, seed=seed, vehicle=vehicle, noise=noise
     )
+    return write_drives_folder(net, out_dir, drives, plot=plot)
+
+
+def write_drives_folder(
+    net: StreetNetwork,
+    out_dir: str | os.PathLike[str],
+    drives: list[tuple[Drive, dict[str, NDArray[np.float64]]]],
+    *,
+    plot: bool = True,
+) -> list[dict[str, Any]]:
+    """Write drives made by :func:`generate_drive` (drive ``i`` at position ``i``) into ``out_dir``.
+
+    The folder layout is the module docstring's: ``drives/<i>.parquet`` (each file via a
+    temporary file and a rename), ``summary.csv`` and, with ``plot``, ``map.png``.
+
+    Returns
+    -------
+    list of dict
+        The summary rows (also written to ``summary.csv``).
+    """
+    out = Path(out_dir)
     rows: list[dict[str, Any]] = []
     (out / "drives").mkdir(parents=True, exist_ok=True)
     for i, (drive, extra) in enumerate(drives):
