@@ -159,7 +159,7 @@ class DataConf:
     odom_topic: str = "/odom"  # nav_msgs/msg/Odometry, geometry_msgs/msg/TwistStamped (or ...WithCovariance...)
     odom_from: str = "twist"  # twist (integrated over each step) or pose (pose differences)
     truth_topic: str | None = None  # ground truth: a pose topic (Odometry, PoseStamped, ...) or sensor_msgs/NavSatFix
-    truth_max_gap_s: float | None = 2.5  # rosbag and CSV truth: interpolated (and scored) only inside intervals up to this (s)
+    truth_max_gap_s: float | None = 2.5  # rosbag/CSV truth: interpolated and scored only in intervals up to this (s)
     truth_align_m: float | None = 50.0  # rosbag GPS truth: fitted to the odometry over its first metres (null: all)
     stamps: str = "header"  # header (header.stamp) or log (the time the bag recorded the message)
     file: str | None = None  # CSV table: t, v, w (m/s, rad/s) or t, x, y[, heading] (m, rad)
@@ -250,7 +250,8 @@ class TrackingConf:
 class NoiseStudyConf:
     """Robustness study (:func:`pipeline.studies.noise_study`): noise levels per kind; all empty = skip."""
 
-    datasets: list[str] = field(default_factory=list)  # data sets to study; [] = every data set of the run
+    # data sets (Berlin, kitti) or drives (kitti/00) to study; `all` or [] = every drive of the run
+    datasets: Any = field(default_factory=list)
     speed_scale: list[float] = field(default_factory=list)  # speed scale errors (fraction)
     speed_white: list[float] = field(default_factory=list)  # white speed noise, fraction of v
     heading_bias: list[float] = field(default_factory=list)  # rad/step

@@ -23,7 +23,8 @@ def multi() -> Tracker:
 def test_speed_beyond_the_range_is_refused_naming_step_value_and_range(multi: Tracker) -> None:
     v = np.full(100, 10.0)
     v[37] = 100.0
-    msg = r"straight: step 37: v = 100 m/step is outside the tracker's speed range \[-20, 20\] m/step \(max_speed = 20\)"
+    msg = (r"straight: step 37: v = 100 m/step is outside the tracker's speed range \[-20, 20\] m/step "
+           r"\(max_speed = 20\)")
     with pytest.raises(InputRangeError, match=msg) as info:
         multi.check_input(v, np.zeros(100), what="straight")
     assert isinstance(info.value, MCANError)
@@ -176,8 +177,8 @@ def test_both_trackers_track_every_speed_up_to_what_the_sheet_represents(kind: s
         res = tr.run(np.full(100, vmax), np.zeros(100))
         assert np.all(np.diff(res.x) > 0), vmax  # every step decoded forwards
         assert res.x[-1] == pytest.approx(100 * vmax, rel=0.01) and abs(res.y[-1]) < 0.01 * 100 * vmax, vmax
-    with pytest.raises(InputRangeError, match=rf"outside .*\[-{limit:.6g}, {limit:.6g}\] m/step \(the largest sheet, .* "
-                                              r"represents at most"):
+    with pytest.raises(InputRangeError, match=rf"outside .*\[-{limit:.6g}, {limit:.6g}\] m/step \(the largest sheet, "
+                                              r".* represents at most"):
         top.run(np.full(10, limit + 0.5), np.zeros(10))
     from test_pipeline import TINY, cfg_of
 

@@ -589,7 +589,7 @@ def reversing_drive(dt: float = 0.05) -> Drive:
     its encoder jittering to -0.0015 m/s, 15 s forwards again; start pose (3 m, -2 m, 2.9 rad), so the
     heading crosses +-pi."""
     def n(s: float) -> int:
-        return int(round(s / dt))
+        return round(s / dt)
 
     k = np.arange(n(20))
     speed = np.concatenate((np.full(n(20), 1.0), np.full(n(8), -0.5), np.where(np.arange(n(4)) % 5 == 2, -0.0015, 0),
