@@ -70,6 +70,19 @@ def _size_mb(path: Path) -> float:
     return path.stat().st_size / 1e6 if path.is_file() else 0.0
 
 
+def mcap_topics(path: Path) -> dict[str, dict[str, float]]:
+    """Messages and their bytes before compression (MB) per topic of an MCAP file, read back."""
+    from mcap.reader import make_reader
+
+    out: dict[str, dict[str, float]] = {}
+    with path.open("rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            row = out.setdefault(channel.topic, {"messages": 0, "mb": 0.0})
+            row["messages"] += 1
+            row["mb"] += len(message.data) / 1e6
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]["mb"]))
+
+
 def measure(repeats: int, k: int, config: TrackerConfig) -> dict[str, dict[str, float]]:
     """Best/median time and file sizes per case."""
     drive = load_kitti_drive(KITTI)
@@ -157,8 +170,11 @@ def main() -> int:
         got = rows[level]["ratio"]
         print(f"logging_overhead_{level} = {got:.2f} (target <= {target}: {'met' if got <= target else 'NOT met'})")
     OUT.mkdir(parents=True, exist_ok=True)
+    topics = mcap_topics(OUT / "logging_files" / "full" / "run.mcap")
+    print("full run.mcap, per topic (messages, MB before compression): "
+          + ", ".join(f"{t} {int(r['messages'])} {r['mb']:.2f}" for t, r in topics.items()))
     report = {"drive": "kitti/00", "n_steps": n, "network": network, "snapshot_every": args.snapshot_every,
-              "repeats": args.repeats,
+              "repeats": args.repeats, "full_mcap_topics": topics,
               "load_average_before": load[:3], "load_average_after": load[3:], "cpu_count": os.cpu_count(),
               "cases": rows, "total_full_mb": rows["full"]["mcap_mb"] + rows["full"]["rrd_mb"], **keys}
     (OUT / "logging.json").write_text(json.dumps(report, indent=2))

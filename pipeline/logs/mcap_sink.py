@@ -130,6 +130,8 @@ _TF_STAMP, _TF_TRANSLATION, _TF_ROTATION = (pb.field_number(FrameTransform, f)
 _TF_FRAMES = tuple(pb.field_bytes(pb.field_number(FrameTransform, "parent_frame_id"), b"map")
                    + pb.field_bytes(pb.field_number(FrameTransform, "child_frame_id"), child)
                    for child in (b"base_link", b"truth"))
+_POSE_LEN = len(pb.planar_pose(_TF_TRANSLATION, _TF_ROTATION, 0.0, 0.0, 0.0))
+assert _TRANSFORMS < 16 and max(len(f) for f in _TF_FRAMES) + _POSE_LEN + 14 < 128  # one-byte tags and lengths
 _FIX_STAMP = pb.field_number(LocationFix, "timestamp")
 _FIX_FRAMES = tuple(pb.field_bytes(pb.field_number(LocationFix, "frame_id"), f) for f in (b"base_link", b"truth"))
 _LATLON = struct.Struct("<BdBd")  # latitude, longitude (doubles: wire type 1)
@@ -294,26 +296,30 @@ class McapSink:
         """``/tf`` and the map fixes at the steps ``at`` (indices into the block)."""
         meta = self._meta
         assert meta is not None
-        stamps = [pb.timestamp(_TF_STAMP, t) for t in ns[at].tolist()]
-        est, tru = _TF_FRAMES
-        pose = pb.planar_pose
+        times = ns[at].tolist()
+        stamps = [pb.timestamp(_TF_STAMP, t) for t in times]
+        (est, e_len), (tru, t_len) = ((f, len(f) + _POSE_LEN) for f in _TF_FRAMES)
+        pose, log, tag = pb.planar_pose, self._ch["/tf"].log, _TRANSFORMS << 3 | 2
         for t, stamp, ex, ey, eh, tx, ty, th in zip(
-                ns[at].tolist(), stamps, b.est_x[at].tolist(), b.est_y[at].tolist(), b.est_heading[at].tolist(),
+                times, stamps, b.est_x[at].tolist(), b.est_y[at].tolist(), b.est_heading[at].tolist(),
                 b.true_x[at].tolist(), b.true_y[at].tolist(), b.true_heading[at].tolist(), strict=True):
-            e = stamp + est + pose(_TF_TRANSLATION, _TF_ROTATION, ex, ey, eh)
-            r = stamp + tru + pose(_TF_TRANSLATION, _TF_ROTATION, tx, ty, th)
-            self._add("/tf", t, pb.field_bytes(_TRANSFORMS, e) + pb.field_bytes(_TRANSFORMS, r))
+            k = len(stamp)  # two FrameTransform fields, their lengths < 128 (one byte each)
+            log(b"".join((bytes((tag, k + e_len)), stamp, est, pose(_TF_TRANSLATION, _TF_ROTATION, ex, ey, eh),
+                          bytes((tag, k + t_len)), stamp, tru, pose(_TF_TRANSLATION, _TF_ROTATION, tx, ty, th))),
+                log_time=t)
         if self._to_lonlat is None or at.size == 0:
             return
         ox, oy = meta.origin
         n = at.size
         lon, lat = self._to_lonlat.transform(np.concatenate((b.est_x[at], b.true_x[at])) + ox,
                                              np.concatenate((b.est_y[at], b.true_y[at])) + oy)
-        fixes = [pb.timestamp(_FIX_STAMP, t) for t in ns[at].tolist()]
+        fixes = [pb.timestamp(_FIX_STAMP, t) for t in times]
+        pack = _LATLON.pack
         for topic, frame, lo, la in (("/location/estimate", _FIX_FRAMES[0], lon[:n], lat[:n]),
                                      ("/location/truth", _FIX_FRAMES[1], lon[n:], lat[n:])):
-            for t, stamp, x, y in zip(ns[at].tolist(), fixes, lo.tolist(), la.tolist(), strict=True):
-                self._add(topic, t, stamp + frame + _LATLON.pack(_LAT_TAG, y, _LON_TAG, x))
+            log = self._ch[topic].log
+            for t, stamp, x, y in zip(times, fixes, lo.tolist(), la.tolist(), strict=True):
+                log(stamp + frame + pack(_LAT_TAG, y, _LON_TAG, x), log_time=t)
 
     def _metrics(self, b: StepBlock, ns: np.ndarray, tick: np.ndarray) -> None:
         """``/metrics`` at the ticks."""

@@ -218,7 +218,12 @@ def poses_blob(field: int, x: np.ndarray, y: np.ndarray, heading: np.ndarray) ->
 
 @functools.lru_cache(maxsize=4096)
 def _seconds(sec: int) -> bytes:
-    return b"\x08" + _varint(sec)  # google.protobuf.Timestamp.seconds = 1 (varint)
+    return b"\x08" + _varint(sec) if sec else b""  # google.protobuf.Timestamp.seconds = 1 (varint)
+
+
+@functools.lru_cache(maxsize=4096)
+def _nanos(nanos: int) -> bytes:
+    return b"\x10" + _varint(nanos) if nanos else b""  # google.protobuf.Timestamp.nanos = 2 (varint)
 
 
 def timestamp(number: int, ns: int) -> bytes:
@@ -229,8 +234,10 @@ def timestamp(number: int, ns: int) -> bytes:
         stamp = Timestamp()
         stamp.FromNanoseconds(int(ns))
         return field_bytes(number, stamp.SerializeToString())
-    body = (_seconds(sec) if sec else b"") + (b"\x10" + varint(nanos) if nanos else b"")
-    return field_bytes(number, body)
+    body = _seconds(sec) + _nanos(nanos)
+    if number >= 16:
+        return field_bytes(number, body)
+    return bytes((number << 3 | 2, len(body))) + body  # a one-byte tag and length (body <= 12 bytes)
 
 
 _PLANAR = struct.Struct("<BBBdBdBBBdBd")
