@@ -164,7 +164,7 @@ def test_unanswered_live_url_is_one_line_before_any_stage(tmp_path: Path) -> Non
                     f"hydra.run.dir={run_dir}", timeout=120)
     assert out.returncode == 2, out.stderr[-2000:]
     lines = [ln for ln in out.stderr.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1, out.stderr
+    assert len(lines) <= 2 and lines[1:] in ([], [f"run folder: {run_dir} (status.json: failed)"]), out.stderr
     assert lines[0].startswith(f"error: logs.live_url=rerun+http://127.0.0.1:{port}/proxy: no Rerun viewer answers")
     assert "Traceback" not in out.stderr
     assert not (run_dir / "data").exists()  # no stage ran
@@ -221,3 +221,166 @@ def test_a_service_that_is_not_rerun_is_named() -> None:
         stop.set()
         th.join(2)
         srv.close()
+
+
+# ------------------------------------------------------------------------------------------
+# python -m pipeline.live: a replay served to a Foxglove WebSocket client
+# ------------------------------------------------------------------------------------------
+LIVE_STEPS = 240
+LIVE_DT = 0.1
+T0_S = 1_700_000_000.0
+LIVE_OVERRIDES = ["model=multiscale", "model.trackers.multi.size=32"]
+#: The WebSocket subprotocol of foxglove-sdk 0.30's server: Foxglove's WebSocket protocol
+#: (foxglove.websocket.v1) under its current name; the server refuses a client without it.
+SUBPROTOCOL = "foxglove.sdk.v1"
+
+
+def _live_drive(path: Path) -> tuple[Path, Any]:
+    from mcan.drive import Drive
+    from mcan.io.table import write_drive
+
+    k = np.arange(LIVE_STEPS)
+    drive = Drive.from_velocities(0.5 + 0.1 * np.sin(k / 20.0), 0.02 * np.sin(k / 30.0), x0=385_000.0,
+                                  y0=6_672_000.0, heading0=0.3, dt=LIVE_DT, name="live/1",
+                                  meta={"crs": "EPSG:3067", "t0_unix_s": T0_S})
+    return write_drive(drive, path), drive
+
+
+def _message_class(channel: dict[str, Any]) -> Any:
+    """The protobuf class of a channel, built from the schema the server advertised."""
+    import base64
+
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    assert channel["encoding"] == "protobuf" and channel["schemaEncoding"] == "protobuf"
+    fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
+    pool = descriptor_pool.DescriptorPool()
+    for f in fds.file:
+        pool.Add(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
+
+
+async def _foxglove_client(port: int, topics: tuple[str, ...], n_messages: int,
+                           timeout_s: float) -> tuple[dict[str, dict[str, Any]], dict[str, list[tuple[int, bytes]]]]:
+    """Connect as Foxglove does (:data:`SUBPROTOCOL`), subscribe to ``topics`` and
+    collect ``(log time, payload)`` per topic until the first topic has ``n_messages``."""
+    import struct
+
+    import websockets
+    from websockets.typing import Subprotocol
+
+    got: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[Subprotocol(SUBPROTOCOL)],
+                                  max_size=None) as ws:
+        assert ws.subprotocol == SUBPROTOCOL
+        channels: dict[str, dict[str, Any]] = {}
+        while not set(topics) <= set(channels):
+            msg = json.loads(await asyncio.wait_for(ws.recv(), timeout_s))
+            if msg["op"] == "advertise":
+                channels.update({c["topic"]: c for c in msg["channels"]})
+        subs = {i: topic for i, topic in enumerate(topics, start=1)}
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+            {"id": i, "channelId": channels[topic]["id"]} for i, topic in subs.items()]}))
+        end = time.monotonic() + timeout_s
+        while len(got[topics[0]]) < n_messages and time.monotonic() < end:
+            data = await asyncio.wait_for(ws.recv(), timeout_s)
+            if isinstance(data, bytes) and data[0] == 0x01:  # message data: sub id, log time, payload
+                sub, log_time = struct.unpack_from("<IQ", data, 1)
+                got[subs[sub]].append((log_time, data[13:]))
+    return channels, got
+
+
+@pytest.fixture
+def live_tool(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], int, Any]]:
+    path, drive = _live_drive(tmp_path / "drive.parquet")
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.live", str(path), *LIVE_OVERRIDES, "--speed", "20",
+                             "--port", "0", "--wait"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout is not None and proc.stderr is not None
+        line = proc.stdout.readline()  # serving ... on ws://127.0.0.1:<port>
+        assert "on ws://127.0.0.1:" in line, (line, proc.stderr.read() if proc.poll() is not None else "")
+        yield proc, int(line.rsplit(":", 1)[1]), drive
+    finally:
+        _stop(proc, signal.SIGINT)
+        for stream in (proc.stdout, proc.stderr):
+            if stream:
+                stream.close()
+
+
+@pytest.mark.slow
+def test_live_replay_reaches_a_foxglove_client(live_tool: tuple[subprocess.Popen[str], int, Any]) -> None:
+    from mcan.tracker import Tracker
+    from pipeline.common import tracker_configs
+
+    proc, port, drive = live_tool
+    topics = ("/pose/estimate", "/tf", "/location/estimate", "/path/truth", "/metrics")
+    channels, got = asyncio.run(_foxglove_client(port, topics, LIVE_STEPS + 1, timeout_s=120.0))
+    # the same tracker, batch, on the same input
+    from test_pipeline import cfg_of
+
+    from pipeline.schema import to_object
+
+    cfg = to_object(cfg_of(*LIVE_OVERRIDES))
+    tracker = Tracker(tracker_configs(cfg, cfg.network)["multi"])
+    tracker.reset(x0=drive.x[0], y0=drive.y[0], heading0=drive.heading[0])
+    res = tracker.run(drive.v, drive.w)
+    assert np.ptp(res.x) > 10.0 and np.all(np.isfinite(res.x))  # a real track, not a standstill
+
+    pose_cls = _message_class(channels["/pose/estimate"])
+    assert channels["/pose/estimate"]["schemaName"] == "foxglove.PoseInFrame"
+    steps, xy, heading = [], [], []
+    for log_time, payload in got["/pose/estimate"]:
+        msg = pose_cls.FromString(payload)
+        assert msg.frame_id == "map"
+        ts = msg.timestamp.seconds * 1_000_000_000 + msg.timestamp.nanos
+        assert ts == log_time
+        steps.append(round((ts - T0_S * 1e9) / (LIVE_DT * 1e9)))
+        xy.append((msg.pose.position.x, msg.pose.position.y))
+        q = msg.pose.orientation
+        heading.append(2.0 * math.atan2(q.z, q.w))
+    assert steps == list(range(LIVE_STEPS + 1))  # the start pose and every step, in order (--wait)
+    xy_a = np.array(xy)
+    np.testing.assert_allclose(xy_a[:, 0], res.x - drive.x[0], atol=1e-6)
+    np.testing.assert_allclose(xy_a[:, 1], res.y - drive.y[0], atol=1e-6)
+    dh = (np.array(heading) - res.heading + math.pi) % (2 * math.pi) - math.pi
+    assert np.abs(dh).max() < 1e-9
+
+    tf_cls = _message_class(channels["/tf"])
+    assert len(got["/tf"]) > LIVE_STEPS // 2
+    for log_time, payload in got["/tf"][-3:]:
+        k = round((log_time - T0_S * 1e9) / (LIVE_DT * 1e9))
+        frames = {t.child_frame_id: t for t in tf_cls.FromString(payload).transforms}
+        assert set(frames) == {"base_link", "truth"}
+        assert frames["base_link"].translation.x == pytest.approx(res.x[k] - drive.x[0], abs=1e-6)
+        assert frames["truth"].translation.y == pytest.approx(drive.y[k] - drive.y[0], abs=1e-6)
+
+    fix_cls = _message_class(channels["/location/estimate"])
+    fix = fix_cls.FromString(got["/location/estimate"][-1][1])
+    assert 60.0 < fix.latitude < 60.3 and 24.5 < fix.longitude < 25.2  # EPSG:3067 near Helsinki
+
+    truth_path = _message_class(channels["/path/truth"]).FromString(got["/path/truth"][0][1])
+    assert len(truth_path.poses) == LIVE_STEPS + 1
+    assert truth_path.poses[-1].position.x == pytest.approx(drive.x[-1] - drive.x[0], abs=1e-6)
+
+    metrics = [json.loads(p) for _, p in got["/metrics"]]
+    assert len(metrics) > LIVE_STEPS // 2 and [m["step"] for m in metrics] == list(range(1, len(metrics) + 1))
+    err = np.hypot(res.x[1:] - drive.x[1:], res.y[1:] - drive.y[1:])[: len(metrics)]
+    np.testing.assert_allclose([m["error_m"] for m in metrics], err, atol=1e-6)
+
+    assert _stop(proc, signal.SIGINT) == 130  # Ctrl-C: a clean stop
+    assert proc.stderr is not None
+    err_text = proc.stderr.read()
+    assert "Traceback" not in err_text and "interrupted" in err_text
+
+
+def test_live_tool_bad_input_is_one_line(tmp_path: Path) -> None:
+    path, _ = _live_drive(tmp_path / "drive.parquet")
+    for args, want in (([str(tmp_path / "missing.parquet")], "does not exist"),
+                       ([str(path), "model.trackers.multi.sise=32"], "no such key"),
+                       ([str(path), "--model", "nope"], "--model nope: no such model")):
+        out = subprocess.run([sys.executable, "-m", "pipeline.live", *args, "--port", "0"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=120, check=False)
+        assert out.returncode == 2, (args, out.stderr[-2000:])
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: ") and want in lines[0], (args, out.stderr)
