@@ -1,12 +1,12 @@
 """Beyond one process: a real Ray cluster on 127.0.0.1 and submitit's local executor.
 
 The module starts one Ray head node (``ray start --head --block``, 2 CPUs, its own port and
-temporary folder) as a child process, runs the track stage and the GA on it and a grid sweep
+temporary folder) as a child process, runs the generate and track stages and the GA on it and a grid sweep
 through Hydra's Ray launcher, and stops the cluster by terminating that child. The submitit
 sweep runs through ``+cluster=submitit_local``, the local sibling of ``+cluster=slurm``.
 
-In ``make test``: the cluster, the track stage on it and the Ray sweep (about a minute on two
-cores). Marked slow (``make test-all``): the GA on Ray and the submitit sweep.
+In ``make test``: the cluster, the generate and track stages on it and the Ray sweep (about a
+minute and a half on two cores). Marked slow (``make test-all``): the GA on Ray and the submitit sweep.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import pytest
 import yaml
 from hydra import compose, initialize_config_dir
 from outcomes import TINY_BOUND, assert_the_ga_did_its_job, assert_tracked
+from test_generate_parallel import GEN, generated, unroutable
 from test_logs_mcap import read_mcap
 
 from pipeline.compute import local_ray_cluster, ray_disconnect
@@ -80,6 +81,27 @@ def test_track_on_ray_matches_one_process(tmp_path: Path, cluster: str) -> None:
     for f in sorted((tmp_path / "local" / "estimates").rglob("*.parquet")):
         assert (tmp_path / "ray" / f.relative_to(tmp_path / "local")).read_bytes() == f.read_bytes()
     assert on_ray["objective"] == local["objective"]
+
+
+def test_generate_on_ray_writes_the_drives_of_one_process(tmp_path: Path, cluster: str) -> None:
+    run(cfg_of(*GEN, "compute.n_jobs=1"), tmp_path / "local")
+    run(cfg_of(*GEN, "compute=ray", f"compute.address={cluster}"), tmp_path / "ray")
+    local = generated(tmp_path / "local", 4, 600.0)  # each result is real before the two are compared
+    on_ray = generated(tmp_path / "ray", 4, 600.0)
+    assert sorted(local) == sorted(on_ray) and [f for f in local if local[f] != on_ray[f]] == []
+
+
+def test_a_ray_task_error_in_generate_is_the_one_line_of_one_process(tmp_path: Path, cluster: str) -> None:
+    from pipeline.csn.errors import RouteError
+
+    city = ["city=local", f"city.source={unroutable(tmp_path)}", "data.n_drives=3", "data.length_km=1",
+            "progress=false", "stages=[generate]"]
+    errors = []
+    for compute in (["compute.n_jobs=1"], ["compute=ray", f"compute.address={cluster}"]):
+        with pytest.raises(RouteError) as caught:
+            run(cfg_of(*city, *compute), tmp_path / compute[-1].replace("=", "_").replace(":", "_"))
+        errors.append(str(caught.value))
+    assert errors[0] == errors[1] and errors[0].startswith("line: ") and "\n" not in errors[0], errors
 
 
 def _on_loopback(ip: str) -> bool:
