@@ -125,14 +125,20 @@ class Run:
 
 @dataclass(frozen=True)
 class Estimate:
-    """One model's estimate of the compared drive in one run (local frame, m)."""
+    """One model's estimate of the compared drive in one run: positions (local frame, m) and
+    ``error = |estimate - truth|`` (m; NaN at poses the ground truth does not cover)."""
 
     run: Run
+    run_label: str
     model: str
-    label: str
     x: NDArray[np.float64]
     y: NDArray[np.float64]
     error: NDArray[np.float64]
+
+    @property
+    def label(self) -> str:
+        """``<run label>/<model>``: the name of the estimate in the recording."""
+        return f"{self.run_label}/{self.model}"
 
 
 def _yaml(path: Path) -> Any:
@@ -154,7 +160,8 @@ def _not_a_run(folder: Path) -> StageError:
 def read_run(folder: str | os.PathLike[str]) -> Run:
     """The run in ``folder`` (its track index may be in the run given as its ``input``)."""
     folder = Path(folder)
-    config = _yaml(folder / "config.yaml") or {}
+    config = _yaml(folder / "config.yaml")
+    config = config if isinstance(config, dict) else {}
     idx = folder / TRACK_INDEX
     if not idx.is_file() and config.get("input"):
         idx = Path(str(config["input"])) / TRACK_INDEX
@@ -170,13 +177,14 @@ def read_run(folder: str | os.PathLike[str]) -> Run:
     status = read_status(folder) or {}
     ov = _yaml(folder / ".hydra" / "overrides.yaml")
     overrides = tuple(str(o) for o in (ov if isinstance(ov, list) else status.get("overrides") or []))
-    hydra_cfg = _yaml(folder / ".hydra" / "hydra.yaml") or {}
-    choices = ((hydra_cfg.get("hydra") or {}).get("runtime") or {}).get("choices") or {}
+    choices: Any = _yaml(folder / ".hydra" / "hydra.yaml")
+    for key in ("hydra", "runtime", "choices"):
+        choices = choices.get(key) if isinstance(choices, dict) else None
     resolved = folder.resolve()
     job = resolved.name.isdigit() and (resolved.parent / "multirun.yaml").is_file()
     name = f"{resolved.parent.name}/{resolved.name}" if job else resolved.name
     return Run(folder=folder, name=name, overrides=overrides, index=index, base=idx.parent.parent,
-               config=config if isinstance(config, dict) else {}, choices=dict(choices), status=status)
+               config=config, choices=dict(choices or {}), status=status)
 
 
 # --------------------------------------------------------------------------------------------
@@ -309,17 +317,15 @@ def load_estimates(runs: Sequence[Run], drive: str) -> tuple[NDArray[np.float64]
                              f"({steps}: other data or data.max_steps)")
         for rec in rows[rows.status != "ok"].itertuples():
             notes.append(f"{label}/{rec.model}: no estimate (status {rec.status}, step {rec.failed_step})")
-        models = _estimates(run, rows, truth)
-        if not models:
-            raise StageError(f"run {run.folder}: no model tracked drive {drive} to its end "
-                             f"(status {', '.join(rows.status.astype(str))} in {TRACK_INDEX})")
-        for model, est in models:
+        for model, est in _estimates(run, rows, truth):
             err = np.hypot(*(est - truth).T)
             if covered is not None:
                 err = np.where(covered, err, np.nan)
-            out.append(Estimate(run=run, model=model, label=f"{label}/{model}", x=est[:, 0] - origin[0],
+            out.append(Estimate(run=run, run_label=label, model=model, x=est[:, 0] - origin[0],
                                 y=est[:, 1] - origin[1], error=err))
-    assert truth0 is not None
+    if truth0 is None or not out:
+        raise StageError(f"no run has an estimate of drive {drive} (every model's status: "
+                         f"{', '.join(notes)})")
     return truth0 - origin, out, notes
 
 
@@ -332,8 +338,7 @@ def _part(text: str) -> str:
 
 def entity(est: Estimate) -> str:
     """Entity path of ``est``'s run and model under ``/world/view/estimate`` and ``/error``."""
-    run_label = est.label.rsplit("/", 1)[0]
-    return f"{_part(run_label)}/{_part(est.model)}"
+    return f"{_part(est.run_label)}/{_part(est.model)}"
 
 
 def blueprint(truth: NDArray[np.float64], estimates: Sequence[Estimate]) -> rrb.Blueprint:
@@ -367,7 +372,7 @@ def runs_document(drive: str, estimates: Sequence[Estimate], notes: Sequence[str
         if id(r) not in seen:
             seen.add(id(r))
             git = r.status.get("git") or {}
-            lines += [f"## {e.label.rsplit('/', 1)[0]}", "", f"- **folder**: {r.folder.resolve()}",
+            lines += [f"## {e.run_label}", "", f"- **folder**: {r.folder.resolve()}",
                       f"- **status**: {r.status.get('status', 'unknown')}",
                       f"- **command**: `{r.status.get('command', '')}`",
                       f"- **git commit**: {git.get('commit')}{' (dirty)' if git.get('dirty') else ''}",
