@@ -14,12 +14,23 @@ from capture_sink import Capture
 from mcan.drive import Drive
 from mcan.tracker import Tracker, TrackerConfig
 from pipeline.logs import LogSettings, track_with_logs
-from pipeline.logs.records import place
 
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
-from pipeline.logs.rerun_sink import COLORS, RERUN_VERSION, SERIES, RerunSink, check_rerun_version  # noqa: E402
+from pipeline.logs.rerun_sink import (  # noqa: E402
+    COLORS,
+    PIECES,
+    PLOTS,
+    RERUN_VERSION,
+    SERIES,
+    THEME_BACKGROUNDS,
+    RerunSink,
+    check_rerun_version,
+    contrast_ratio,
+    grid,
+    torus_pieces,
+)
 
 N_STEPS = 153
 K = 10
@@ -72,14 +83,61 @@ def static_value(reader: Any, entity: str, column: str) -> Any:
     raise AssertionError(f"{entity} has no {column}")
 
 
-def _full_map(t: Any, ent: str, row: int, n: int, dtype: Any) -> np.ndarray:
-    """Rebuild the N x N sheet from the logged window and its translation (the window's
-    corner; a window across the sheet's edge wraps around the torus)."""
-    buf = t.column(f"{ent}:DepthImage:buffer")[row].as_py()[0]
-    fmt = t.column(f"{ent}:DepthImage:format")[row].as_py()[0]
-    tx, ty, _ = t.column(f"{ent}:Transform3D:translation")[row].as_py()[0]
-    crop = np.frombuffer(bytes(buf), dtype).reshape(fmt["height"], fmt["width"])
-    return place((int(ty), int(tx), crop.astype(np.float32)), n).astype(np.float64)
+def layout_views(reader: Any) -> list[tuple[str, str, str, bool | None]]:
+    """(class, origin, name, legend shown) of each view of the recording's default layout, read back."""
+    props: dict[str, dict[str, Any]] = {}
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        view = str(chunk.entity_path).removesuffix("/PlotLegend")
+        for k, v in chunk.to_record_batch().to_pydict().items():
+            if k.endswith(("ViewBlueprint:class_identifier", "ViewBlueprint:space_origin",
+                           "ViewBlueprint:display_name", "PlotLegend:visible")) and v[-1]:
+                props.setdefault(view, {})[k.rsplit(":", 1)[1]] = v[-1][0]
+    return [(p["class_identifier"], p["space_origin"], p.get("display_name", ""), p.get("visible"))
+            for p in props.values() if "class_identifier" in p]
+
+
+def at_steps(store: Any, contents: str, steps: list[int]) -> Any:
+    """What the viewer shows of ``contents`` at each of ``steps`` (Rerun's latest-at query)."""
+    return store.reader(index="step", contents=contents, fill_latest_at=True,
+                        using_index_values=np.array(steps, np.int64)).to_arrow_table()
+
+
+def sheets_shown(store: Any, k: int, steps: list[int], n: int, dtype: Any) -> list[np.ndarray]:
+    """The N x N sheet ``k`` as the viewer draws it at each of ``steps``: the bump's pieces
+    (``.../view/bump/<p>``, each image at its translation), each checked to lie inside the sheet."""
+    ent = f"/activity/scale{k}/view/bump"
+    t = at_steps(store, f"{ent}/**", steps)
+    out = []
+    for row in range(len(steps)):
+        sheet = np.zeros((n, n), np.float64)
+        for p in range(PIECES):
+            name = f"{ent}/{p}:DepthImage:buffer"
+            buf = t.column(name)[row].as_py() if name in t.schema.names else None  # absent: never a piece there
+            if not buf:  # cleared at this step (an empty row), or never logged yet
+                continue
+            fmt = t.column(f"{ent}/{p}:DepthImage:format")[row].as_py()[0]
+            tx, ty, _ = t.column(f"{ent}/{p}:Transform3D:translation")[row].as_py()[0]
+            h, w, r, c = fmt["height"], fmt["width"], int(ty), int(tx)
+            assert r >= 0 and r + h <= n and c >= 0 and c + w <= n, (k, steps[row], p, r, c, h, w)  # inside
+            assert not sheet[r : r + h, c : c + w].any()  # the pieces do not overlap
+            sheet[r : r + h, c : c + w] = np.frombuffer(bytes(buf[0]), dtype).reshape(h, w)
+        out.append(sheet)
+    return out
+
+
+def estimated_path_shown(store: Any, steps: list[int]) -> list[np.ndarray]:
+    """The estimated path as the viewer draws it at each of ``steps`` (its block segments,
+    ``/world/view/estimate/path/<j>``, latest-at, joined; local frame, m)."""
+    t = at_steps(store, "/world/view/estimate/path/**", steps)
+    names = sorted((n for n in t.schema.names if n.endswith(":LineStrips2D:strips")),
+                   key=lambda n: int(n.split(":")[0].rsplit("/", 1)[1]))
+    out = []
+    for row in range(len(steps)):
+        segs = [np.array(t.column(n)[row].as_py()[0]) for n in names if t.column(n)[row].as_py()]
+        for a, b in itertools.pairwise(segs):
+            np.testing.assert_array_equal(b[0], a[-1])  # each from the end of the one before
+        out.append(np.vstack([segs[0], *(s[1:] for s in segs[1:])]))
+    return out
 
 
 @pytest.mark.parametrize("float16", [False, True])
@@ -91,25 +149,31 @@ def test_recording_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, fl
     ents = {str(c.entity_path) for c in reader.stream()}
     for e in ("/world/view/truth/path", "/world/view/estimate/path/0", "/world/view/position", "/series", "/marks",
               "/events", "/activity/ring", "/hd_ring/view/polar", "/hd_ring/view/reference", "/run",
-              *[f"/activity/scale{k}/view/bump" for k in range(4)]):
+              "/world/view/grid", *[f"/activity/scale{k}/view/bump/{p}" for k in range(4) for p in range(PIECES)]):
         assert e in ents, e
+    assert not any(e.startswith("/geo") for e in ents)  # no CRS: no map
+    views = layout_views(reader)
+    assert not any(c == "Map" for c, *_ in views) and ("2D", "/world") in [(c, o) for c, o, *_ in views]
+    plots = [v for v in views if v[0] == "TimeSeries"]
+    assert len(plots) == 6 and all(legend is True for *_, legend in plots)  # legends on
+    assert all(0 < len(name) <= 24 for _, _, name, _ in views), views  # short enough to fit the title bars
 
+    # every sheet at every snapshot, as drawn: the bump's pieces, each inside the sheet, are the whole sheet
     steps = sorted(cap.maps)
     dtype = np.float16 if float16 else np.float32
-    edge = 0
+    wrapped = cleared = 0
     for k in range(4):
-        ent = f"/activity/scale{k}/view/bump"
-        t = table(store, ent)
-        assert t.column("step").to_pylist() == steps
-        fmts = t.column(f"{ent}:DepthImage:format").to_pylist()
-        corners = t.column(f"{ent}:Transform3D:translation").to_pylist()
-        crossing = [i for i, (f, c) in enumerate(zip(fmts, corners, strict=True))
-                    if c[0][0] + f[0]["width"] > 32 or c[0][1] + f[0]["height"] > 32]
-        edge += len(crossing)
-        for row in (0, 7, len(steps) - 1, *crossing[:3]):
-            got = _full_map(t, ent, row, 32, dtype)
-            np.testing.assert_array_equal(got, cap.maps[steps[row]][k].astype(dtype).astype(np.float64))
-    assert edge > 0  # some bump crossed its sheet's edge: drawn as its window, across the edge
+        for step, got in zip(steps, sheets_shown(store, k, steps, 32, dtype), strict=True):
+            want = cap.maps[step][k].astype(dtype).astype(np.float64)
+            assert want.any()
+            np.testing.assert_array_equal(got, want)
+        t = at_steps(store, f"/activity/scale{k}/view/bump/**", steps)
+        shown = {p: t.column(n).to_pylist() for p in range(PIECES)
+                 if (n := f"/activity/scale{k}/view/bump/{p}:DepthImage:buffer") in t.schema.names}
+        wrapped += sum(1 for p, bufs in shown.items() if p > 0 for b in bufs if b)
+        cleared += sum(1 for bufs in shown.values() for b in bufs if b is not None and not b)
+    assert cleared > 0  # ... and a piece no longer there is cleared (not drawn from an older snapshot)
+    assert wrapped > 0  # some bump crossed its sheet's edge: drawn in pieces, inside the sheet
     ring = table(store, "/activity/ring")
     for row in range(len(steps)):  # the active run, at its first neuron, wrapping around the ring
         buf = ring.column("/activity/ring:DepthImage:buffer")[row].as_py()[0]
@@ -121,10 +185,14 @@ def test_recording_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, fl
         np.testing.assert_array_equal(got, want)
         assert values.size < want.size
 
-    t = table(store, "/series")
-    assert t.column("step").to_pylist() == list(range(N_STEPS + 1))
-    vals = np.array([v for v in t.column("/series:Scalars:scalars").to_pylist()])
-    col = {name: vals[:, i] for i, name in enumerate(SERIES)}
+    col = {}
+    for entity, _, series, names, _ in PLOTS:  # one entity per plot, its series in order
+        t = table(store, entity)
+        assert t.column("step").to_pylist() == list(range(N_STEPS + 1))
+        vals = np.array(t.column(f"{entity}:Scalars:scalars").to_pylist())
+        col |= {name: vals[:, i] for i, name in enumerate(series)}
+        assert static_value(reader, entity, "SeriesLines:names") == list(names)  # what its legend says
+    assert sorted(col) == sorted(SERIES)
     np.testing.assert_allclose(col["error_m"], np.hypot(res.x - drive.x, res.y - drive.y), rtol=1e-12)
     np.testing.assert_array_equal(col["scale_index"][1:], res.scale_index)
     np.testing.assert_array_equal(col["v"][1:], drive.v)
@@ -141,16 +209,25 @@ def test_recording_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, fl
     time_col = t.column("time").to_pylist()
     assert (time_col[1] - time_col[0]).total_seconds() == pytest.approx(0.05) and time_col[0].year >= 2025
 
-    # the estimated path: one segment per block, each from the end of the one before, ending at the estimate
+    # the estimated path as drawn at every snapshot: from the start to the estimate of that step,
+    # through the estimate every K steps
+    shown = estimated_path_shown(store, steps)
+    local = res.xy - origin
+    for step, path in zip(steps, shown, strict=True):
+        np.testing.assert_allclose(path[0], [0.0, 0.0], atol=1e-6)  # the start, in the local frame
+        np.testing.assert_allclose(path[-1], local[step], rtol=0, atol=1e-3)
+        every_k = local[: step + 1 : K]
+        assert len(path) >= len(every_k)
+        assert np.abs(path[:, None] - every_k[None]).max(axis=2).min(axis=0).max() < 1e-3
+    assert len(shown[-1]) > len(shown[0]) and len({len(p) for p in shown}) == len(steps)  # it grows at each
     names = sorted((e for e in ents if e.startswith("/world/view/estimate/path/")),
                    key=lambda e: int(e.rsplit("/", 1)[1]))
-    segs = [np.array(table(store, e).column(f"{e}:LineStrips2D:strips").to_pylist()[0][0]) for e in names]
-    np.testing.assert_allclose(segs[0][0], [0.0, 0.0], atol=1e-6)  # the start, in the local frame
-    for a, b in itertools.pairwise(segs):
-        np.testing.assert_array_equal(b[0], a[-1])
-    np.testing.assert_allclose(segs[-1][-1] + origin, res.xy[-1], rtol=0, atol=1e-3)
-    colors = table(store, names[0]).column(f"{names[0]}:LineStrips2D:colors").to_pylist()[0]
-    assert colors == [int.from_bytes(bytes([*COLORS["estimate"], 255]), "big")]
+    last = table(store, names[-1])  # the block-end mark a repair cuts at: the run's last step
+    assert last.column("step").to_pylist()[-1] == N_STEPS
+    np.testing.assert_allclose(last.column(f"{names[-1]}:LineStrips2D:strips").to_pylist()[-1][0][-1],
+                               local[-1], atol=1e-3)
+    colors = last.column(f"{names[-1]}:LineStrips2D:colors").to_pylist()
+    assert colors == [[int.from_bytes(bytes([*COLORS["estimate"], 255]), "big")]] * last.num_rows
 
     run = static_text(store, "/run")
     assert "**status**: ok" in run and "origin (x, y)" in run and "multi" in run
@@ -184,10 +261,10 @@ def test_interrupted_recording_is_complete(
     with pytest.raises(exc, match="stop at step 60"):
         _run(tracker, drive, tmp_path, cap)
     _, store = store_of(tmp_path / "run.rrd")
-    t = table(store, "/activity/scale0/view/bump")
+    t = table(store, "/activity/scale0/view/bump/0")
     assert t.column("step").to_pylist() == list(range(0, 61, 10))
-    np.testing.assert_array_equal(_full_map(t, "/activity/scale0/view/bump", 6, 32, np.float32),
-                                  cap.maps[60][0].astype(np.float32))
+    (got,) = sheets_shown(store, 0, [60], 32, np.float32)
+    np.testing.assert_array_equal(got, cap.maps[60][0].astype(np.float32))
     assert table(store, "/series").column("step").to_pylist() == list(range(61))
     events = table(store, "/events").column("/events:TextLog:text").to_pylist()
     assert exc.__name__ in events[-1][0]
@@ -256,3 +333,133 @@ def test_ring_windows_wrap_around_the_ring() -> None:
         np.testing.assert_array_equal(got, rings[i])
     start, window = _ring_windows(rings[:2])
     assert window.shape == (2, 1, 4) and window[0, 0].tolist() == [1, 2, 3, 4]
+
+
+def test_trajectory_is_in_metres_with_a_grid(tracker: Tracker, drive: Drive, tmp_path: Path) -> None:
+    """The trajectory view shows the local frame's metres: ``/world/view`` only flips y (no
+    scale, no shift), the truth path is the drive minus the origin, and a grid of round
+    spacing with its values (labels) covers the drive."""
+    _run(tracker, drive, tmp_path, Capture(), level="light")
+    reader, _ = store_of(tmp_path / "run.rrd")
+    assert static_value(reader, "/world/view", "Transform3D:scale")[0] == [1.0, -1.0, 1.0]
+    with pytest.raises(AssertionError, match="no Transform3D:translation"):
+        static_value(reader, "/world/view", "Transform3D:translation")
+    truth = np.array(static_value(reader, "/world/view/truth/path", "LineStrips2D:strips")[0])
+    local = np.column_stack((drive.x - drive.x[0], drive.y - drive.y[0]))
+    np.testing.assert_allclose(truth, local, atol=1e-3)
+    lines = np.array(static_value(reader, "/world/view/grid", "LineStrips2D:strips"))  # (L, 2, 2)
+    xs, ys = np.unique(lines[:, :, 0]), np.unique(lines[:, :, 1])
+    spacing = np.diff(xs)
+    assert np.allclose(spacing, spacing[0]) and np.allclose(np.diff(ys), spacing[0])
+    mantissa = spacing[0] / 10 ** math.floor(math.log10(spacing[0]))
+    assert min(abs(mantissa - m) for m in (1, 2, 5)) < 1e-6  # 1, 2 or 5 m times a power of ten
+    assert xs[0] <= local[:, 0].min() and xs[-1] >= local[:, 0].max()
+    assert ys[0] <= local[:, 1].min() and ys[-1] >= local[:, 1].max()
+    assert min(len(xs), len(ys)) >= 2 and max(len(xs), len(ys)) <= 12  # about six cells along the longer side
+    labels = static_value(reader, "/world/view/grid/values", "Points2D:labels")
+    at = np.array(static_value(reader, "/world/view/grid/values", "Points2D:positions"))
+    assert len(labels) == len(xs) + len(ys)
+    for text, (x, y) in zip(labels, at, strict=True):  # each value beside its line, outside the grid
+        axis, value = text.split(" ")
+        if axis == "E":
+            assert float(value) == pytest.approx(x) and y < ys[0]
+        else:
+            assert axis == "N" and float(value) == pytest.approx(y) and x < xs[0]
+
+
+def test_grid_spacing() -> None:
+    """The spacing is the smallest of 1, 2, 5 m times a power of ten giving at most six cells
+    along the drive's longer side."""
+    lines, at, labels = grid((-3.0, 1234.0, -40.0, 10.0))  # 1237 m / 6 = 206 m: 500 m cells
+    assert np.unique(lines[:, :, 0]).tolist() == [-500.0, 0.0, 500.0, 1000.0, 1500.0]
+    assert np.unique(lines[:, :, 1]).tolist() == [-500.0, 0.0, 500.0]
+    assert labels[:2] == ["E -500", "E 0"] and labels[-1] == "N 500" and len(labels) == len(at) == 8
+    lines, _, _ = grid((0.0, 1150.0, 0.0, 10.0))  # 192 m: 200 m cells
+    assert np.unique(lines[:, :, 0]).tolist() == [0.0, 200.0, 400.0, 600.0, 800.0, 1000.0, 1200.0]
+    lines, _, _ = grid((0.0, 0.0, 0.0, 0.0))  # a drive that does not move: 1 m cells
+    assert np.unique(lines[:, :, 0]).tolist() == [0.0]
+
+
+def test_map_view_for_a_drive_with_a_crs(tracker: Tracker, drive: Drive, tmp_path: Path) -> None:
+    """A drive with a CRS (here UTM 35N, as a city drive's) gets ``/geo``: the truth, the
+    positions every step and the estimated path at every snapshot in WGS 84, for the layout's
+    map view."""
+    from pyproj import Transformer
+
+    tracker.reset(x0=drive.x[0], y0=drive.y[0], heading0=drive.heading[0])
+    res = track_with_logs(tracker, drive, tmp_path, LogSettings(snapshot_every=K, mcap=False),
+                          run_meta={"model": "multi", "crs": "EPSG:32635"})
+    reader, store = store_of(tmp_path / "run.rrd")
+    to_ll = Transformer.from_crs("EPSG:32635", "EPSG:4326", always_xy=True)
+    lon, lat = to_ll.transform(drive.x, drive.y)
+    elon, elat = to_ll.transform(res.x, res.y)
+    assert 59.0 < lat[0] < 61.0 and 24.0 < lon[0] < 26.0  # southern Finland
+    truth = np.array(static_value(reader, "/geo/truth/path", "GeoLineStrings:line_strings")[0])
+    np.testing.assert_allclose(truth, np.column_stack((lat, lon)), rtol=0, atol=1e-7)
+    pos = np.array(table(store, "/geo/position").column("/geo/position:GeoPoints:positions").to_pylist())
+    np.testing.assert_allclose(pos[:, 0], np.column_stack((lat, lon)), rtol=0, atol=1e-7)
+    np.testing.assert_allclose(pos[:, 1], np.column_stack((elat, elon)), rtol=0, atol=1e-7)
+    steps = list(range(0, N_STEPS + 1, K))
+    t = at_steps(store, "/geo/estimate/path/**", steps)
+    names = sorted((n for n in t.schema.names if n.endswith(":GeoLineStrings:line_strings")),
+                   key=lambda n: int(n.split(":")[0].rsplit("/", 1)[1]))
+    for row, step in enumerate(steps):  # at each snapshot: the path so far, ending at the estimate
+        segs = [t.column(n)[row].as_py() for n in names]
+        shown = [np.array(s[0]) for s in segs if s]
+        np.testing.assert_allclose(shown[-1][-1], [elat[step], elon[step]], rtol=0, atol=1e-7)
+        np.testing.assert_allclose(shown[0][0], [elat[0], elon[0]], rtol=0, atol=1e-7)
+    views = layout_views(reader)
+    assert {("Map", "/geo"), ("2D", "/world")} <= {(c, o) for c, o, *_ in views}  # the map beside the metric view
+
+
+def test_torus_pieces_lie_inside_the_sheet() -> None:
+    """A window across the sheet's edges is cut into up to four pieces inside the sheet that
+    together hold it where the torus puts it (records.place)."""
+    from pipeline.logs.records import place
+
+    rng = np.random.default_rng(1)
+    n = 10
+    for r0, c0, h, w in ((0, 0, 3, 4), (8, 2, 4, 3), (3, 9, 2, 5), (7, 8, 5, 6), (0, 5, 10, 5), (9, 9, 10, 10)):
+        a = rng.random((h, w)).astype(np.float32) + 0.1
+        pieces = torus_pieces((r0, c0, a), n)
+        assert len(pieces) == PIECES
+        sheet = np.zeros((n, n), np.float32)
+        for piece in pieces:
+            if piece is None:
+                continue
+            r, c, v = piece
+            assert r >= 0 and r + v.shape[0] <= n and c >= 0 and c + v.shape[1] <= n
+            assert not sheet[r : r + v.shape[0], c : c + v.shape[1]].any()
+            sheet[r : r + v.shape[0], c : c + v.shape[1]] = v
+        np.testing.assert_array_equal(sheet, place((r0, c0, a), n))
+        assert sum(p is not None for p in pieces) == (1 + (r0 + h > n)) * (1 + (c0 + w > n))
+
+
+def test_colours_are_legible_in_both_themes(tracker: Tracker, drive: Drive, tmp_path: Path) -> None:
+    """Every label (drawn in its entity's colour on a box of the theme's colour) and every
+    plotted series, as stored in the recording, has a WCAG contrast ratio of at least 3 against
+    the panel and the label box of Rerun's dark and light themes (their colours are checked on
+    the viewer's pictures by tests/test_logs_view.py)."""
+    tracker.reset(x0=drive.x[0], y0=drive.y[0], heading0=drive.heading[0])
+    track_with_logs(tracker, drive, tmp_path, LogSettings(snapshot_every=K, mcap=False), run_meta={"model": "multi"})
+    reader, _ = store_of(tmp_path / "run.rrd")
+
+    def rgb(packed: int) -> list[int]:
+        return list(int(packed).to_bytes(4, "big")[:3])
+
+    labelled = ["/world/view/start", "/world/view/grid/values", "/hd_ring/view/compass",
+                "/activity/scale0/view/labels"]
+    colours = {e: static_value(reader, e, "Points2D:colors") for e in labelled}
+    assert all(static_value(reader, e, "Points2D:labels") for e in labelled)
+    colours["/world/view/position"] = static_value(reader, "/world/view/position", "Points2D:colors")
+    colours |= {e: static_value(reader, e, "SeriesLines:colors") for e, *_ in PLOTS}
+    colours["/marks"] = static_value(reader, "/marks", "SeriesPoints:colors")
+    assert sum(len(colours[e]) for e, *_ in PLOTS) == len(SERIES)
+    for entity, packed in colours.items():
+        for c in packed:
+            for theme, backgrounds in THEME_BACKGROUNDS.items():
+                for where, bg in backgrounds.items():
+                    ratio = contrast_ratio(rgb(c), bg)
+                    assert ratio >= 3.0, (entity, rgb(c), theme, where, round(ratio, 2))
+    assert contrast_ratio([200, 200, 200], THEME_BACKGROUNDS["light"]["label"]) < 1.5  # the old grey labels
+    assert contrast_ratio([0, 0, 0], [255, 255, 255]) == pytest.approx(21.0)

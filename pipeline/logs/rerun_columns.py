@@ -16,7 +16,8 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
-__all__ = ["FLOAT_CHANNELS", "blobs", "column", "image_formats", "scalars", "strings", "strips", "vectors"]
+__all__ = ["FLOAT_CHANNELS", "blobs", "column", "geo_strips", "image_formats", "latlon", "scalars", "strings", "strips",
+           "vectors"]
 
 
 def _type(batch: Any) -> pa.DataType:
@@ -26,6 +27,8 @@ def _type(batch: Any) -> pa.DataType:
 _VEC = {2: _type(rr.components.Position2DBatch([[0.0, 0.0]])), 3: _type(rr.components.Translation3DBatch([[0.0] * 3]))}
 _BLOB = _type(rr.components.ImageBufferBatch([b"\0"]))
 _STRIP = _type(rr.components.LineStrip2DBatch([[[0.0, 0.0], [1.0, 1.0]]]))
+_LATLON = _type(rr.components.LatLonBatch([[0.0, 0.0]]))
+_GEO_STRIP = _type(rr.components.GeoLineStringBatch([[[0.0, 0.0], [1.0, 1.0]]]))
 #: Rerun's channel datatype name of each numpy float type of an image.
 FLOAT_CHANNELS = {np.dtype(np.float16): "F16", np.dtype(np.float32): "F32"}
 
@@ -108,3 +111,17 @@ def strips(points: Sequence[np.ndarray]) -> pa.Array:
     np.cumsum([len(p) for p in points], out=offsets[1:])
     inner = vectors(np.concatenate(points) if points else np.zeros((0, 2), np.float32))
     return pa.ListArray.from_arrays(pa.array(offsets), inner, type=_STRIP)
+
+
+def latlon(values: np.ndarray) -> pa.Array:
+    """``(n, 2)`` latitude, longitude (degrees, WGS 84) as Rerun float64 ``LatLon`` positions."""
+    v = np.ascontiguousarray(values, dtype=np.float64)
+    return pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), type=_LATLON)
+
+
+def geo_strips(points: Sequence[np.ndarray]) -> pa.Array:
+    """Geographic line strips (``GeoLineStrings:line_strings``) of ``(n, 2)`` latitude, longitude."""
+    offsets = np.zeros(len(points) + 1, np.int32)
+    np.cumsum([len(p) for p in points], out=offsets[1:])
+    inner = latlon(np.concatenate(points) if points else np.zeros((0, 2)))
+    return pa.ListArray.from_arrays(pa.array(offsets), inner, type=_GEO_STRIP)

@@ -44,10 +44,12 @@ repair`` completes the file).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import tempfile
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Literal
 
@@ -62,7 +64,8 @@ from pipeline.logs import rerun_columns as rc
 from pipeline.logs import rerun_live
 from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status, heading_deg
 
-__all__ = ["COLORS", "FLIP", "RERUN_VERSION", "RerunSink", "blueprint", "check_rerun_version", "run_document"]
+__all__ = ["COLORS", "FLIP", "PLOTS", "RERUN_VERSION", "SERIES", "THEME_BACKGROUNDS", "RerunSink", "blueprint",
+           "check_rerun_version", "contrast_ratio", "grid", "run_document", "torus_pieces"]
 
 #: The rerun-sdk version the recordings are written with (pinned in pyproject.toml).
 RERUN_VERSION = "0.41.0"
@@ -91,11 +94,44 @@ def application_id(model: str) -> str:
     one layout per application, so each model's recordings open with their own layout side by side."""
     safe = "".join(c if c.isalnum() or c in "_-" else "_" for c in model)
     return f"{APPLICATION_ID}_{safe}" if safe else APPLICATION_ID
-#: Colours readable on Rerun's dark theme.
-COLORS = {"truth": [110, 200, 255], "estimate": [255, 140, 30], "outline": [150, 150, 150],
-          "switch": [255, 220, 60], "wrap": [235, 80, 200], "heading_error": [240, 90, 90]}
-#: Colour, width (px) and draw order of each segment of the estimated path (one row each).
-_PATH_STYLE = tuple(rr.LineStrips2D.columns(colors=[COLORS["estimate"]], radii=[-1.5], draw_order=[20.0]))
+#: Colours of the recording, legible in both of the viewer's themes: each has a WCAG contrast
+#: ratio of at least 3 against the panel and label backgrounds of the dark and the light theme
+#: (:data:`THEME_BACKGROUNDS`; relative luminance between about 0.12 and 0.3). Labels are drawn
+#: in their entity's colour on a box of the theme's colour, so the labels use them too.
+COLORS = {"truth": [30, 120, 230], "estimate": [220, 100, 0], "outline": [128, 128, 128],
+          "label": [120, 120, 120], "grid": [128, 128, 128], "switch": [170, 120, 0], "wrap": [210, 60, 180],
+          "heading_error": [220, 50, 50], "error": [0, 145, 125], "sheet": [128, 128, 128], "v": [40, 150, 40],
+          "w": [150, 90, 230]}
+#: Backgrounds of Rerun's two themes (0.41, web viewer, measured on its pictures): the views'
+#: panel and the boxes labels are drawn on.
+THEME_BACKGROUNDS = {"dark": {"panel": [13, 13, 13], "label": [29, 29, 29]},
+                     "light": {"panel": [255, 255, 255], "label": [239, 239, 239]}}
+
+
+def relative_luminance(rgb: Any) -> float:
+    """WCAG 2.1 relative luminance of an sRGB colour (0-255 channels)."""
+    c = np.asarray(rgb, np.float64)[:3] / 255.0
+    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return float(lin @ np.array([0.2126, 0.7152, 0.0722]))
+
+
+def contrast_ratio(a: Any, b: Any) -> float:
+    """WCAG 2.1 contrast ratio of two sRGB colours (1 to 21)."""
+    la, lb = sorted((relative_luminance(a), relative_luminance(b)), reverse=True)
+    return (la + 0.05) / (lb + 0.05)
+
+
+#: Colour, width (px) and draw order of the estimated path (descriptor, one value each).
+_PATH_STYLE = tuple((c.component_descriptor(), c.component_batch.as_arrow_array()) for c in
+                    rr.LineStrips2D.columns(colors=[COLORS["estimate"]], radii=[-1.5], draw_order=[20.0]))
+_GEO_PATH_STYLE = tuple((c.component_descriptor(), c.component_batch.as_arrow_array()) for c in
+                        rr.GeoLineStrings.columns(colors=[COLORS["estimate"]], radii=[-2.0]))
+
+
+def _style(style: tuple[tuple[rr.ComponentDescriptor, Any], ...], rows: int) -> list[rr.ComponentColumn]:
+    """Columns of ``rows`` rows repeating each of ``style``'s one-value components."""
+    pick = np.zeros(rows, np.int64)
+    return [rc.column(d, a.take(pick)) for d, a in style]
 #: The y-flip on every ``.../view`` entity (north up in Rerun's +y-down 2-D views).
 FLIP = [1.0, -1.0, 1.0]
 _COLORMAP: Literal["viridis"] = "viridis"
@@ -105,10 +141,21 @@ FLUSH_EVERY_S = 0.2
 #: forever once its thread has died (a full disk), which would hang the worker.
 FLUSH_TIMEOUT_S = 30.0
 _STUCK: list[rr.RecordingStream] = []  # streams whose file could not be flushed, kept undropped
-#: The series of ``/series`` (one scalar each per step; NaN where undefined, e.g. v at step 0).
-SERIES = ("error_m", "heading_deg", "true_heading_deg", "heading_error_deg", "scale_index", "v", "w")
-_SERIES_COLORS = ([230, 230, 230], COLORS["estimate"], COLORS["truth"], COLORS["heading_error"], [200, 200, 200],
-                  [120, 220, 120], [200, 160, 255])
+#: The plotted series, one scalar each per step (NaN where undefined, e.g. v at step 0), and
+#: where they are: entity, title of its view, its series and their names in the legend, colours.
+#: One entity per view, so that each legend names what its view shows. ``/series`` itself is
+#: the position error (``/series/**`` all of them).
+PLOTS = (("/series", "position error (m)", ("error_m",), ("position error",), ("error",)),
+         ("/series/heading", "heading (deg)", ("heading_deg", "true_heading_deg"), ("estimate", "truth"),
+          ("estimate", "truth")),
+         ("/series/heading_error", "heading error (deg)", ("heading_error_deg",), ("heading error",),
+          ("heading_error",)),
+         ("/series/sheet", "moving sheet", ("scale_index",), ("moving sheet",), ("sheet",)),
+         ("/series/v", "v (m/step)", ("v",), ("v",), ("v",)),
+         ("/series/w", "w (rad/step)", ("w",), ("w",), ("w",)))
+SERIES = tuple(name for *_, series, _, _ in PLOTS for name in series)
+#: Pieces of a bump's window on the sheet (the torus cut into at most four rectangles).
+PIECES = 4
 
 
 #: Descriptors of the components written per block.
@@ -116,7 +163,27 @@ _D = {"positions": rr.Points2D.descriptor_positions(), "scalars": rr.Scalars.des
       "text": rr.TextLog.descriptor_text(), "level": rr.TextLog.descriptor_level(),
       "buffer": rr.DepthImage.descriptor_buffer(), "format": rr.DepthImage.descriptor_format(),
       "translation": rr.Transform3D.descriptor_translation(), "vectors": rr.Arrows2D.descriptor_vectors(),
-      "strips": rr.LineStrips2D.descriptor_strips()}
+      "strips": rr.LineStrips2D.descriptor_strips(), "geo_positions": rr.GeoPoints.descriptor_positions(),
+      "geo_strips": rr.GeoLineStrings.descriptor_line_strings()}
+
+
+def torus_pieces(crop: tuple[int, int, np.ndarray], size: int) -> list[tuple[int, int, np.ndarray] | None]:
+    """A bump's window ``(row0, col0, values)`` on the ``size x size`` torus (see
+    :class:`~pipeline.logs.records.Snapshot`) cut into the pieces that lie inside the sheet:
+    ``[p0, p1, p2, p3]``, piece ``2 * wr + wc`` holding the rows that wrapped (``wr = 1``: past
+    the bottom edge, placed from row 0) or not, and the columns likewise; ``None`` where there
+    is no such piece. Each piece is ``(row, col, values)`` with ``row + height <= size`` and
+    ``col + width <= size``."""
+    r0, c0, a = crop
+    h, w = a.shape
+    rows = [(r0, slice(0, min(h, size - r0))), (0, slice(size - r0, h))]
+    cols = [(c0, slice(0, min(w, size - c0))), (0, slice(size - c0, w))]
+    out: list[tuple[int, int, np.ndarray] | None] = []
+    for r, rs in rows:
+        for c, cs in cols:
+            piece = a[rs, cs]
+            out.append((r, c, piece) if piece.size else None)
+    return out
 
 
 def _ring_windows(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -134,33 +201,45 @@ def _ring_windows(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return start, rings[np.arange(m)[:, None], cells].reshape(m, 1, width)
 
 
-#: The trajectory view shows the frame ``[-W/2, W/2] x [-H/2, H/2]`` (plus a margin), ``W : H``
-#: about the view's shape in the default layout (``full``: half the window's width; ``light``:
-#: all of it). Each drive is fitted into it by the transform of ``/world/view``
-#: (:func:`world_transform`), so the default layout is the same for every drive of a model
-#: and is built once per process.
-TRAJECTORY_FRAME = {"full": (1900.0, 1000.0), "light": (3800.0, 1000.0)}
-_MARGIN = 0.06
-
-
-def _frame(meta: RunMeta) -> tuple[float, float]:
-    return TRAJECTORY_FRAME["full" if meta.settings.snapshots else "light"]
-
-
-def world_transform(meta: RunMeta, extent: tuple[float, float, float, float]) -> rr.Transform3D:
-    """The transform of ``/world/view``: the y-flip (north up), and the scale and shift that fit
-    ``extent`` = (xmin, xmax, ymin, ymax) of the drive (local frame, m) into the trajectory
-    frame (:data:`TRAJECTORY_FRAME`), aspect kept. The logged coordinates stay in metres."""
+def grid(extent: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """The metric grid of the trajectory view, covering ``extent`` = (xmin, xmax, ymin, ymax)
+    of the drive (local frame, m), its spacing 1, 2 or 5 times a power of ten metres (about six
+    cells across the drive): its lines (``(L, 2, 2)``, m), and where its values are written
+    (``(M, 2)``: the east value of each north-south line below its bottom end, the north value
+    of each east-west line left of its left end, outside the grid) with those labels (``E x``,
+    ``N y``: metres from the start)."""
     x0, x1, y0, y1 = extent
-    w, h = _frame(meta)
-    s = min(w / max(x1 - x0, 1.0), h / max(y1 - y0, 1.0))
-    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
-    return rr.Transform3D(translation=[-s * cx, s * cy, 0.0], scale=[s, -s, 1.0])  # drawn = (s(x-cx), -s(y-cy))
+    raw = max(x1 - x0, y1 - y0, 6.0) / 6.0
+    mag = 10.0 ** math.floor(math.log10(raw))
+    step = next(m * mag for m in (1.0, 2.0, 5.0, 10.0) if m * mag >= raw * (1 - 1e-9))
+    gx = np.arange(math.floor(x0 / step), math.ceil(x1 / step) + 1) * step
+    gy = np.arange(math.floor(y0 / step), math.ceil(y1 / step) + 1) * step
+    lines = [[[x, gy[0]], [x, gy[-1]]] for x in gx] + [[[gx[0], y], [gx[-1], y]] for y in gy]
+    at = [[x, gy[0] - 0.2 * step] for x in gx] + [[gx[0] - 0.35 * step, y] for y in gy]
+    labels = [f"E {x:g}" for x in gx] + [f"N {y:g}" for y in gy]
+    return np.array(lines, np.float64), np.array(at, np.float64), labels
+
+
+@functools.lru_cache(maxsize=16)
+def lonlat_transformer(crs: str | None) -> Any:
+    """A pyproj transformer from ``crs`` to WGS 84 longitude, latitude, or ``None`` (no CRS, or
+    one pyproj does not understand: a warning says so)."""
+    if not crs:
+        return None
+    from pyproj import CRS, Transformer
+    from pyproj.exceptions import CRSError
+
+    try:
+        return Transformer.from_crs(CRS.from_user_input(crs), "EPSG:4326", always_xy=True)
+    except CRSError as exc:
+        warnings.warn(f"logs: CRS {crs!r} not understood ({exc}); the .rrd has no map view", stacklevel=2)
+        return None
 
 
 def _layout_key(meta: RunMeta) -> tuple[Any, ...]:
-    """What the default layout depends on (the same for every drive of a model)."""
-    return meta.model, meta.settings.snapshots, meta.size, tuple(meta.scales), round(_range(meta), 12)
+    """What the default layout depends on (the same for every drive of a model, with or without a CRS)."""
+    return (meta.model, meta.settings.snapshots, meta.size, tuple(meta.scales), round(_range(meta), 12),
+            lonlat_transformer(meta.crs) is not None)
 
 
 _LAYOUTS: dict[tuple[Any, ...], bytes] = {}
@@ -178,42 +257,32 @@ def layout_file(meta: RunMeta) -> bytes:
     return _LAYOUTS[key]
 
 
-def blueprint(meta: RunMeta) -> rrb.Blueprint:
-    """Default layout (the trajectory view shows the frame of :data:`TRAJECTORY_FRAME`)."""
-    w, h = (0.5 * (1.0 + 2.0 * _MARGIN) * v for v in _frame(meta))
-    bounds = rrb.VisualBounds2D(x_range=[-w, w], y_range=[-h, h])
-    traj = rrb.Spatial2DView(origin="/world", name="trajectory, north up: truth (blue) vs estimate (orange)",
-                             visual_bounds=bounds)
-    def plot(name: str, show: tuple[str, ...], legend: bool = False) -> rrb.TimeSeriesView:
-        visible = [n in show for n in SERIES]
-        return rrb.TimeSeriesView(origin="/series", name=name,
-                                  overrides={"/series": rr.SeriesLines.from_fields(visible_series=visible)},
-                                  plot_legend=rrb.PlotLegend(visible=legend))
+def _plots() -> list[rrb.TimeSeriesView]:
+    """The time-series views (:data:`PLOTS`), each with its legend; the moving sheet's with the
+    scale switches and wraparounds (``/marks``)."""
+    legend = rrb.PlotLegend(visible=True, corner=rrb.Corner2D.LeftTop)
+    return [rrb.TimeSeriesView(origin=entity, contents=[entity, "/marks"] if entity == "/series/sheet" else [entity],
+                               name=title, plot_legend=legend) for entity, title, *_ in PLOTS]
 
-    plots = [
-        plot("position error (m)", ("error_m",)),
-        plot("heading (deg, ccw from east): estimate orange, truth blue", ("heading_deg", "true_heading_deg")),
-        plot("heading error (deg)", ("heading_error_deg",)),
-        rrb.TimeSeriesView(origin="/", contents=["/series", "/marks"], name="moving sheet; marks: switch, wraparound",
-                           overrides={"/series": rr.SeriesLines.from_fields(
-                               visible_series=[n == "scale_index" for n in SERIES])},
-                           plot_legend=rrb.PlotLegend(visible=False)),
-        plot("v (m/step)", ("v",)),
-        plot("w (rad/step)", ("w",)),
-    ]
+
+def blueprint(meta: RunMeta) -> rrb.Blueprint:
+    """Default layout: the trajectory in metres (and, for a drive with a CRS, on a map), the
+    time series, the run and its events; at the ``full`` level the sheets and the ring too."""
+    traj: rrb.Container | rrb.View = rrb.Spatial2DView(origin="/world", name="trajectory (m), north up")
+    if lonlat_transformer(meta.crs) is not None:
+        traj = rrb.Horizontal(traj, rrb.MapView(origin="/geo", name="map (OpenStreetMap)",
+                                                background=rrb.MapProvider.OpenStreetMap))
     text = rrb.Horizontal(rrb.TextDocumentView(origin="/run", name="run"),
                           rrb.TextLogView(origin="/events", name="events"))
-    right = rrb.Vertical(traj, rrb.Grid(*plots, grid_columns=2), text, row_shares=[5, 4, 2])
+    right = rrb.Vertical(traj, rrb.Grid(*_plots(), grid_columns=2), text, row_shares=[5, 4, 2])
     time_panel = rrb.TimePanel(timeline="step", play_state="following", state="collapsed")
     if not meta.settings.snapshots:
         return rrb.Blueprint(right, time_panel, collapse_panels=True)
     n = meta.size
     sheet_bounds = rrb.VisualBounds2D(x_range=[-2.0, n + 24.0], y_range=[-n - 2.0, 2.0])
-    hi = _range(meta)
-    sheets = [rrb.Spatial2DView(origin=f"/activity/scale{k}", visual_bounds=sheet_bounds,
-                                name=f"sheet {k} · {s:g} m/neuron · 0–{hi:.2g}")
+    sheets = [rrb.Spatial2DView(origin=f"/activity/scale{k}", visual_bounds=sheet_bounds, name=f"sheet {k}: {s:g} m")
               for k, s in enumerate(meta.scales)]
-    ring = rrb.Spatial2DView(origin="/hd_ring", name="heading ring (ccw from E)",
+    ring = rrb.Spatial2DView(origin="/hd_ring", name="heading ring",
                              visual_bounds=rrb.VisualBounds2D(x_range=[-1.9, 1.9], y_range=[-1.9, 1.9]))
     left = rrb.Grid(*sheets, ring, grid_columns=2 if len(sheets) < 4 else 3)
     return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[1, 1]), time_panel, collapse_panels=True)
@@ -257,6 +326,8 @@ class RerunSink:
         self._rec: rr.RecordingStream | None = None
         self._meta: RunMeta | None = None
         self._path: list[np.ndarray] = []
+        self._geo_path: list[np.ndarray] = []
+        self._to_lonlat: Any = None
         self._segments = 0
         self._chunks: list[Chunk] = []
         self._last_step = 0
@@ -268,7 +339,6 @@ class RerunSink:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         ox, oy = meta.origin
         tx, ty = drive.x - ox, drive.y - oy
-        extent = (float(tx.min()), float(tx.max()), float(ty.min()), float(ty.max()))
         rec = rr.RecordingStream(application_id(meta.model), recording_id=meta.recording_id)
         self._rec = rec
         rerun_live.open_sinks(rec, self.path, meta.settings)  # the file; the viewer with logs.live
@@ -278,33 +348,53 @@ class RerunSink:
         rec.send_recording_start_time_nanos(int(meta.time_origin_ns))
         rec.log("/run", rr.TextDocument(run_document(meta, {"status": "running"}), media_type=rr.MediaType.MARKDOWN),
                 static=True)
-        rec.log("/world/view", world_transform(meta, extent), static=True)
+        self._static_world(rec, (float(tx.min()), float(tx.max()), float(ty.min()), float(ty.max())))
         rec.log("/world/view/truth/path", rr.LineStrips2D([np.column_stack((tx, ty)).astype(np.float32)],
-                                                         colors=[COLORS["truth"]], radii=[-4.0], draw_order=10.0),
+                                                         colors=[COLORS["truth"]], radii=[-3.0], draw_order=10.0),
                 static=True)
-        rec.log("/world/view/start", rr.Points2D([[0.0, 0.0]], colors=[[255, 255, 255]], radii=[-5.0],
-                                                 labels=["start"]), static=True)
-        rec.log("/world/view/position", rr.Points2D.from_fields(
-            colors=[COLORS["truth"], COLORS["estimate"]], radii=[-7.0, -7.0], draw_order=30.0), static=True)
-        rec.log("/series", rr.SeriesLines(names=list(SERIES), colors=list(_SERIES_COLORS)), static=True)
+        self._to_lonlat = lonlat_transformer(meta.crs)
+        if self._to_lonlat is not None:
+            lon, lat = self._to_lonlat.transform(drive.x, drive.y)
+            rec.log("/geo/truth/path", rr.GeoLineStrings(lat_lon=[np.column_stack((lat, lon))],
+                                                         colors=[COLORS["truth"]], radii=[-3.0]), static=True)
+            rec.log("/geo/position", rr.GeoPoints.from_fields(colors=[COLORS["truth"], COLORS["estimate"]],
+                                                              radii=[-6.0, -6.0]), static=True)
+        for entity, _, _, names, colors in PLOTS:
+            rec.log(entity, rr.SeriesLines(names=list(names), colors=[COLORS[c] for c in colors]), static=True)
         rec.log("/marks", rr.SeriesPoints(names=["scale switch", "wraparound (sheet)"],
                                           colors=[COLORS["switch"], COLORS["wrap"]], markers=["up", "cross"],
                                           marker_sizes=[5.0, 6.0]), static=True)
         if meta.settings.snapshots:
             self._static_sheets(rec, meta)
 
+    @staticmethod
+    def _static_world(rec: rr.RecordingStream, extent: tuple[float, float, float, float]) -> None:
+        """The trajectory view's frame: the y-flip only (the coordinates are the local frame's
+        metres), the metric grid with its values, the start and the position styles."""
+        rec.log("/world/view", rr.Transform3D(scale=FLIP), static=True)
+        lines, at, labels = grid(extent)
+        rec.log("/world/view/grid", rr.LineStrips2D(lines.astype(np.float32), colors=[[*COLORS["grid"], 90]],
+                                                    radii=[-0.5], draw_order=0.0), static=True)
+        rec.log("/world/view/grid/values", rr.Points2D(at.astype(np.float32), radii=[0.0], colors=[COLORS["label"]],
+                                                       labels=labels), static=True)
+        rec.log("/world/view/start", rr.Points2D([[0.0, 0.0]], colors=[COLORS["label"]], radii=[-5.0],
+                                                 labels=["start"]), static=True)
+        rec.log("/world/view/position", rr.Points2D.from_fields(
+            colors=[COLORS["truth"], COLORS["estimate"]], radii=[-7.0, -7.0], draw_order=30.0,
+            labels=["truth", "estimate"], show_labels=False), static=True)
+
     def _static_sheets(self, rec: rr.RecordingStream, meta: RunMeta) -> None:
         n, hi = meta.size, _range(meta)
         bar = np.linspace(0.0, hi, 64, dtype=np.float32).reshape(64, 1)
-        shade = {"colormap": _COLORMAP, "depth_range": [0.0, hi], "meter": 1.0}
-        parts = {  # the same for every sheet: built once
+        shade: dict[str, Any] = {"colormap": _COLORMAP, "depth_range": [0.0, hi], "meter": 1.0}
+        parts: dict[str, list[Any]] = {  # the same for every sheet: built once
             "": [rr.Transform3D(scale=FLIP)],
             "/sheet": [rr.Boxes2D(mins=[[0.0, 0.0]], sizes=[[n, n]], colors=[COLORS["outline"]], radii=[-1.0])],
-            "/bump": [rr.DepthImage.from_fields(**shade, draw_order=-5.0)],
+            **{f"/bump/{p}": [rr.DepthImage.from_fields(**shade, draw_order=-5.0)] for p in range(PIECES)},
             "/colorbar": [rr.DepthImage(bar, **shade),
                           rr.Transform3D(translation=[n + 3.0, 0.0, 0.0], scale=[4.0, n / 64.0, 1.0])],
             "/labels": [rr.Points2D([[n + 9.0, 1.0], [n + 9.0, n - 1.0]], radii=[0.0], labels=["0", f"{hi:.3g}"],
-                                    colors=[[220, 220, 220]])],
+                                    colors=[COLORS["label"]])],
             # the sheet's zero colour: one zero pixel, stretched over the sheet
             "/background": [rr.DepthImage(np.zeros((1, 1), np.float32), **shade, draw_order=-30.0),
                             rr.Transform3D(scale=[n, n, 1.0])],
@@ -319,7 +409,7 @@ class RerunSink:
                                                            draw_order=40.0), static=True)  # above the curve
         rec.log("/hd_ring/view/compass", rr.Points2D([[1.7, 0.0], [0.0, 1.7], [-1.7, 0.0], [0.0, -1.7]], radii=[0.0],
                                                      labels=["E 0°", "N 90°", "W 180°", "S 270°"],
-                                                     colors=[[200, 200, 200]]), static=True)
+                                                     colors=[COLORS["label"]]), static=True)
         rec.log("/hd_ring/view/polar", rr.Points2D.from_fields(colors=[COLORS["estimate"]], radii=[-2.0]),
                 static=True)
         rec.log("/hd_ring/view/heading", rr.Arrows2D.from_fields(colors=[COLORS["estimate"]], radii=[-1.5]),
@@ -350,28 +440,55 @@ class RerunSink:
         moved = b.scale_index >= 0
         heading = heading_deg(np.column_stack((b.est_heading, b.true_heading)))
         values = np.column_stack((b.error, heading, b.heading_error * deg,
-                                  np.where(moved, b.scale_index, np.nan), b.v, b.w))
-        self._put("/series", idx, rc.column(_D["scalars"], rc.scalars(values), np.full(len(b), len(SERIES))))
+                                  np.where(moved, b.scale_index, np.nan), b.v, b.w))  # the order of SERIES
+        first = 0
+        for entity, _, series, _, _ in PLOTS:
+            cols = values[:, first : first + len(series)]
+            first += len(series)
+            self._put(entity, idx, rc.column(_D["scalars"], rc.scalars(cols), np.full(len(b), len(series))))
         self._events(b)
         if b.snapshots:
             self._snapshots(b.snapshots)
-        # the estimated path, one segment per block (shown from the block's last step on); queued
-        # last, so a file that holds it holds the whole block (the step a repair cuts at)
-        k = meta.settings.snapshot_every
-        seg = np.column_stack((b.est_x, b.est_y))[(b.steps % k == 0) | (b.steps == b.steps[-1])]
-        seg = np.vstack((*self._path[-1:], seg)).astype(np.float32)
-        self._path = [seg[-1:]]
-        last = int(b.steps[-1])
-        self._put(f"/world/view/estimate/path/{self._segments}", self._idx(np.array([last], np.int64)),
-                  rc.column(_D["strips"], rc.strips([seg])), *_PATH_STYLE)
-        self._segments += 1
+        self._path_rows(b)
         rec.send_chunks(self._chunks)  # one call per block: cheaper than one per entity
         self._chunks = []
-        self._last_step = last
+        self._last_step = int(b.steps[-1])
         now = time.perf_counter()
         if now - self._flushed >= FLUSH_EVERY_S:  # on disk at most about this far behind
             rerun_live.flush(rec, FLUSH_TIMEOUT_S, meta.settings)
             self._flushed = now
+
+    def _path_rows(self, b: StepBlock) -> None:
+        """The estimated path: one entity per block, ``/world/view/estimate/path/<j>``, with a
+        row at each snapshot step of the block (every ``snapshot_every`` steps) and at its last
+        step, each the block's path from the end of the one before up to that step, through
+        the estimate every ``snapshot_every`` steps. Queued last, so a file that holds it holds
+        the whole block (the step a repair cuts at). The map gets the same rows (``/geo``)."""
+        meta = self._meta
+        assert meta is not None
+        k = meta.settings.snapshot_every
+        at = np.flatnonzero((b.steps % k == 0) | (b.steps == b.steps[-1]))
+        xy = np.column_stack((b.est_x[at], b.est_y[at]))
+        pts = np.vstack((*self._path[-1:], xy))
+        first = len(pts) - len(xy)  # 1 after the first block: the end of the block before
+        self._path = [pts[-1:]]
+        prefixes = [pts[: first + i + 1] for i in range(len(at))]
+        idx = self._idx(b.steps[at])
+        if self._to_lonlat is not None:
+            lon, lat = self._to_lonlat.transform(b.true_x + meta.origin[0], b.true_y + meta.origin[1])
+            elon, elat = self._to_lonlat.transform(b.est_x + meta.origin[0], b.est_y + meta.origin[1])
+            fixes = np.column_stack((lat, lon, elat, elon)).reshape(-1, 2)
+            self._put("/geo/position", self._idx(b.steps),
+                      rc.column(_D["geo_positions"], rc.latlon(fixes), np.full(len(b), 2)))
+            gpts = np.vstack((*self._geo_path[-1:], np.column_stack((elat[at], elon[at]))))
+            self._geo_path = [gpts[-1:]]
+            self._put(f"/geo/estimate/path/{self._segments}", idx,
+                      rc.column(_D["geo_strips"], rc.geo_strips([gpts[: first + i + 1] for i in range(len(at))])),
+                      *_style(_GEO_PATH_STYLE, len(at)))
+        self._put(f"/world/view/estimate/path/{self._segments}", idx,
+                  rc.column(_D["strips"], rc.strips([p.astype(np.float32) for p in prefixes])),
+                  *_style(_PATH_STYLE, len(at)))
+        self._segments += 1
 
     def _events(self, b: StepBlock) -> None:
         if not b.events:
@@ -385,16 +502,20 @@ class RerunSink:
         self._put("/marks", idx, rc.column(_D["scalars"], rc.scalars(marks), np.full(len(b.events), 2)))
 
     def _snapshots(self, snaps: tuple[Snapshot, ...]) -> None:
-        """The bump windows (a window across the sheet's edge is drawn across it: the sheet is a
+        """The bump windows (cut into the pieces that lie inside the sheet: the sheet is a
         torus), the ring's activity, its polar curve and the heading arrow."""
         idx = self._idx(np.array([s.step for s in snaps], np.int64))
         for k in range(len(snaps[0].crops)):
-            crops = [s.crops[k] for s in snaps]
-            corners = np.array([[c0, r0, 0.0] for r0, c0, _ in crops], np.float32)
-            self._put(f"/activity/scale{k}/view/bump", idx,
-                      rc.column(_D["buffer"], rc.blobs([a for _, _, a in crops], self.dtype)),
-                      rc.column(_D["format"], rc.image_formats([a.shape for _, _, a in crops], self.dtype)),
-                      rc.column(_D["translation"], rc.vectors(corners)))
+            pieces = [torus_pieces(s.crops[k], s.size) for s in snaps]
+            for p in range(PIECES):
+                have = [piece for ps in pieces if (piece := ps[p]) is not None]
+                lengths = [int(ps[p] is not None) for ps in pieces]  # 0: no piece here (cleared)
+                corners = np.array([[c0, r0, 0.0] for r0, c0, _ in have], np.float32).reshape(-1, 3)
+                self._put(f"/activity/scale{k}/view/bump/{p}", idx,
+                          rc.column(_D["buffer"], rc.blobs([a for _, _, a in have], self.dtype), lengths),
+                          rc.column(_D["format"], rc.image_formats([a.shape for _, _, a in have], self.dtype),
+                                    lengths),
+                          rc.column(_D["translation"], rc.vectors(corners), lengths))
         rings = np.stack([s.ring for s in snaps]).astype(np.float32)
         start, window = _ring_windows(rings)
         self._put("/activity/ring", idx, rc.column(_D["buffer"], rc.blobs(list(window), np.float32)),

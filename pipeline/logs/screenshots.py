@@ -5,8 +5,11 @@
 Without ``--rrd`` a demo recording is made first: the first 600 steps of KITTI 00 when
 ``../shared/data`` is there, else a simulated drive, tracked by the multiscale tracker at the
 ``full`` level. Each recording is served by ``rerun FILE --web-viewer`` on 127.0.0.1, opened in
-Chromium through playwright, and saved as ``<out>/<name>.png`` once the viewer has drawn it.
-``--docs`` also copies the demo's picture to ``docs/rerun_layout.png``.
+Chromium through playwright, and saved once the viewer has drawn it, in both of the viewer's
+themes (it follows the browser's ``prefers-color-scheme``, set through playwright's
+``color_scheme``): ``<out>/<name>.png`` (dark) and ``<out>/<name>_light.png`` (light).
+``--docs`` also copies the demo's pictures to ``docs/rerun_layout.png`` and
+``docs/rerun_layout_light.png``.
 
 Needs Debian's ``chromium`` (or ``chromium-headless-shell``); nothing is installed here. The
 viewer's CLI keeps settings under ``$HOME``; a throwaway home is used.
@@ -26,7 +29,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 from urllib.parse import quote
 
 import numpy as np
@@ -36,7 +39,15 @@ from pipeline.common import StageError
 ROOT = Path(__file__).resolve().parents[2]
 KITTI00 = ROOT.parent / "shared" / "data" / "kitti" / "poses" / "00.txt"
 BROWSERS = ("chromium", "chromium-headless-shell", "chromium-browser", "google-chrome")
+Theme = Literal["dark", "light"]
+#: The viewer's themes (it follows the browser's colour scheme).
+THEMES: tuple[Theme, ...] = ("dark", "light")
 INSTALL_HINT = "install it with `sudo apt-get install -y chromium` (Debian/Ubuntu), then run `make screenshots` again"
+
+
+def theme_png(stem: Path, theme: str) -> Path:
+    """The picture of ``stem`` in ``theme``: ``<stem>.png`` (dark) or ``<stem>_light.png``."""
+    return stem.with_name(stem.name + ("" if theme == "dark" else f"_{theme}") + ".png")
 
 
 def find_browser() -> str:
@@ -103,8 +114,11 @@ def _stop_group(proc: subprocess.Popen[bytes]) -> None:
 
 
 def screenshot(rrd: Path, png: Path, *, size: tuple[int, int] = (1600, 1000), settle_s: float = 5.0,
-               browser: str | None = None) -> Path:
-    """Render ``rrd`` in the web viewer and save ``png``."""
+               browser: str | None = None, theme: Theme = "dark") -> Path:
+    """Render ``rrd`` in the web viewer in ``theme`` (``dark`` or ``light``: the viewer follows
+    the browser's ``prefers-color-scheme``) and save ``png``."""
+    if theme not in THEMES:
+        raise StageError(f"screenshots: theme {theme!r} is not one of {', '.join(THEMES)}")
     from playwright.sync_api import sync_playwright
 
     exe = browser or find_browser()
@@ -115,27 +129,28 @@ def screenshot(rrd: Path, png: Path, *, size: tuple[int, int] = (1600, 1000), se
                                    args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                                          "--ignore-gpu-blocklist", "--no-sandbox"])
         try:
-            page = chrome.new_page(viewport={"width": size[0], "height": size[1]})
+            page = chrome.new_page(viewport={"width": size[0], "height": size[1]}, color_scheme=theme)
             page.goto(url, wait_until="load", timeout=60_000)
             page.wait_for_selector("canvas", timeout=60_000)
             _wait_loaded(page, settle_s)
-            page.screenshot(path=str(png))
+            page.screenshot(path=str(png), timeout=120_000)
         finally:
             chrome.close()
     return png
 
 
-def _wait_loaded(page: Any, settle_s: float, limit_s: float = 180.0) -> None:
+def _wait_loaded(page: Any, settle_s: float, limit_s: float = 300.0, same: int = 4) -> None:
     """Wait until the viewer has taken in the whole recording: the page (the viewer follows
-    the newest data) looks the same in three pictures taken 2 s apart; then ``settle_s``."""
+    the newest data) looks the same in ``same`` pictures taken 2.5 s apart (a busy machine can
+    stall the viewer for a few seconds while it loads); then ``settle_s``."""
     page.wait_for_timeout(3000)
     end = time.monotonic() + limit_s
     shots: list[bytes] = []
     while time.monotonic() < end:
-        shots = [*shots[-2:], page.screenshot()]
-        if len(shots) == 3 and shots[0] == shots[1] == shots[2]:
+        shots = [*shots[-(same - 1):], page.screenshot(timeout=120_000)]  # a loaded machine draws slowly
+        if len(shots) == same and len(set(shots)) == 1:
             break
-        page.wait_for_timeout(2000)
+        page.wait_for_timeout(2500)
     page.wait_for_timeout(int(settle_s * 1000))
 
 
@@ -161,23 +176,28 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pipeline.logs.screenshots", description=__doc__.splitlines()[0])
     ap.add_argument("--rrd", type=Path, action="append", default=[], help="recording(s) to render")
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "screenshots", help="folder of the PNGs")
-    ap.add_argument("--docs", action="store_true", help="also write docs/rerun_layout.png (demo recording)")
+    ap.add_argument("--docs", action="store_true",
+                    help="also write docs/rerun_layout.png and docs/rerun_layout_light.png (demo recording)")
     ap.add_argument("--settle", type=float, default=5.0, help="seconds the viewer gets to draw once loaded")
     args = ap.parse_args(argv)
     try:
         browser = find_browser()
-        todo = [(p, args.out / f"{p.parent.name}_{p.stem}.png") for p in args.rrd]
+        todo = [(p, args.out / f"{p.parent.name}_{p.stem}") for p in args.rrd]
         if not todo:
             demo = demo_recording(args.out / "demo")
-            todo = [(demo, args.out / "rerun_layout.png")]
-        for rrd, png in todo:
+            todo = [(demo, args.out / "rerun_layout")]
+        for rrd, _ in todo:
             if not rrd.is_file():
                 raise StageError(f"screenshots: {rrd} does not exist")
-            screenshot(rrd, png, settle_s=args.settle, browser=browser)
-            print(f"wrote {png} (from {rrd})")
+        for rrd, stem in todo:
+            for theme in THEMES:
+                png = screenshot(rrd, theme_png(stem, theme), settle_s=args.settle, browser=browser, theme=theme)
+                print(f"wrote {png} (from {rrd}, {theme} theme)")
         if args.docs and not args.rrd:
-            shutil.copyfile(todo[0][1], ROOT / "docs" / "rerun_layout.png")
-            print(f"wrote {ROOT / 'docs' / 'rerun_layout.png'}")
+            for theme in THEMES:
+                docs = theme_png(ROOT / "docs" / "rerun_layout", theme)
+                shutil.copyfile(theme_png(todo[0][1], theme), docs)
+                print(f"wrote {docs}")
     except StageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
