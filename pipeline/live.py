@@ -206,8 +206,11 @@ class LiveServer:
     def port(self) -> int:
         return int(self.server.port)
 
-    def stop(self) -> None:
-        self.server.stop()
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the server; one that has not stopped after ``timeout_s`` is left to the exit."""
+        done = threading.Thread(target=self.server.stop, name="foxglove-stop", daemon=True)
+        done.start()
+        done.join(timeout_s)
 
     # ----------------------------------------------------------------------------------------
     def poses(self, ns: int, est: tuple[float, float, float], truth: tuple[float, float, float]) -> None:

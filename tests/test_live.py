@@ -291,29 +291,30 @@ async def _foxglove_client(port: int, topics: tuple[str, ...], n_messages: int,
 
 
 @pytest.fixture
-def live_tool(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], int, Any]]:
+def live_tool(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], int, Any, Path]]:
     path, drive = _live_drive(tmp_path / "drive.parquet")
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.live", str(path), *LIVE_OVERRIDES, "--speed", "20",
-                             "--port", "0", "--wait"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    err = tmp_path / "live.stderr"
+    with err.open("w") as err_file:  # a file, not a pipe: nothing the tool writes can block it
+        proc = subprocess.Popen([sys.executable, "-m", "pipeline.live", str(path), *LIVE_OVERRIDES, "--speed", "20",
+                                 "--port", "0", "--wait"], cwd=ROOT, stdout=subprocess.PIPE, stderr=err_file,
+                                text=True)
     try:
-        assert proc.stdout is not None and proc.stderr is not None
+        assert proc.stdout is not None
         line = proc.stdout.readline()  # serving ... on ws://127.0.0.1:<port>
-        assert "on ws://127.0.0.1:" in line, (line, proc.stderr.read() if proc.poll() is not None else "")
-        yield proc, int(line.rsplit(":", 1)[1]), drive
+        assert "on ws://127.0.0.1:" in line, (line, err.read_text())
+        yield proc, int(line.rsplit(":", 1)[1]), drive, err
     finally:
         _stop(proc, signal.SIGINT)
-        for stream in (proc.stdout, proc.stderr):
-            if stream:
-                stream.close()
+        if proc.stdout:
+            proc.stdout.close()
 
 
 @pytest.mark.slow
-def test_live_replay_reaches_a_foxglove_client(live_tool: tuple[subprocess.Popen[str], int, Any]) -> None:
+def test_live_replay_reaches_a_foxglove_client(live_tool: tuple[subprocess.Popen[str], int, Any, Path]) -> None:
     from mcan.tracker import Tracker
     from pipeline.common import tracker_configs
 
-    proc, port, drive = live_tool
+    proc, port, drive, err_path = live_tool
     topics = ("/pose/estimate", "/tf", "/location/estimate", "/path/truth", "/metrics")
     channels, got = asyncio.run(_foxglove_client(port, topics, LIVE_STEPS + 1, timeout_s=120.0))
     # the same tracker, batch, on the same input
@@ -368,9 +369,8 @@ def test_live_replay_reaches_a_foxglove_client(live_tool: tuple[subprocess.Popen
     err = np.hypot(res.x[1:] - drive.x[1:], res.y[1:] - drive.y[1:])[: len(metrics)]
     np.testing.assert_allclose([m["error_m"] for m in metrics], err, atol=1e-6)
 
-    assert _stop(proc, signal.SIGINT) == 130  # Ctrl-C: a clean stop
-    assert proc.stderr is not None
-    err_text = proc.stderr.read()
+    assert _stop(proc, signal.SIGINT) == 130, err_path.read_text()[-3000:]  # Ctrl-C: a clean stop
+    err_text = err_path.read_text()
     assert "Traceback" not in err_text and "interrupted" in err_text
 
 
@@ -384,3 +384,36 @@ def test_live_tool_bad_input_is_one_line(tmp_path: Path) -> None:
         assert out.returncode == 2, (args, out.stderr[-2000:])
         lines = out.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: ") and want in lines[0], (args, out.stderr)
+
+
+def test_live_source_is_read_as_the_pipeline_reads_it(tmp_path: Path) -> None:
+    """A bag is read as ``data=rosbag`` (with the given data.* keys), a CSV table as ``data=csv``,
+    a drive file as it is: the same drive the pipeline's readers give."""
+    from test_rosbag import ODOM, T0_NS, odometry_messages, write_bag
+
+    from mcan.drive import Drive
+    from pipeline.live import load_source
+    from pipeline.sources.csv_table import read_csv_drive
+    from pipeline.sources.rosbag import read_rosbag_drive
+
+    k = np.arange(60)
+    drive = Drive.from_velocities(1.0 + 0.2 * np.sin(k / 9.0), 0.03 * np.cos(k / 7.0), heading0=0.2, dt=0.1)
+    stamps = T0_NS + np.arange(drive.n_steps + 1) * 10**8
+    bag = write_bag(tmp_path / "bag", {"/robot/odom": (ODOM, odometry_messages(drive, stamps), stamps)})
+    cfg, got = load_source(str(bag), ["data.odom_topic=/robot/odom", "data.max_steps=50"])
+    assert cfg.data.sources == ["rosbag"] and cfg.data.bag == str(bag)
+    want = read_rosbag_drive(cfg.data).drive.head(50)
+    assert got.n_steps == 50
+    np.testing.assert_array_equal(got.v, want.v)
+    np.testing.assert_array_equal(got.w, want.w)
+    np.testing.assert_allclose(np.cumsum(got.v), np.cumsum(drive.v[:50]), rtol=1e-6)  # the bag's odometry
+
+    csv = _odometry_csv(tmp_path / "odom.csv")
+    cfg, got = load_source(str(csv))
+    np.testing.assert_array_equal(got.v, read_csv_drive(cfg.data).drive.v)
+    assert got.n_steps == N_ROWS - 1
+
+    from mcan.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"data\.odom_topic.*/nope"):
+        load_source(str(bag), ["data.odom_topic=/nope"])
