@@ -30,7 +30,7 @@ test-all: $(STAMP)  ## every test, slow ones included
 
 bench: $(STAMP)  ## benchmarks: tracker, simulator, GA, logging, parallel/Ray -> outputs/bench/*.json
 	$(PY) bench/bench_core.py
-	@for b in bench/bench_csn.py bench/bench_logging.py bench/bench_ga.py bench/bench_parallel.py bench/bench_tracking.py; do \
+	@for b in bench/bench_csn.py bench/bench_logging.py bench/bench_pb.py bench/bench_ga.py bench/bench_parallel.py bench/bench_tracking.py; do \
 	  if [ -f $$b ]; then echo; echo "== $$b"; $(PY) $$b || exit 1; fi; done
 	@echo; echo "== summary"; $(PY) bench/summary.py
 
