@@ -211,6 +211,46 @@ def _support_1d(occ: NDArray[np.bool_], w0: int, n: int, full: bool) -> tuple[in
 
 
 @numba.njit(cache=True)
+def _segments(off: int, wl: int, full: bool, n: int) -> tuple[int, int, int, int, int, int]:
+    """Cells of a window axis that read ``src = dst - off`` inside the window (neurons).
+
+    Returns two segments ``(dst0, dst1, src0)``: destination cells ``[dst0, dst1)`` read source
+    cells from ``src0`` on. A window that is not the whole axis reads nothing outside itself
+    (that activity is zero), so one segment is used; a whole axis (``full``) wraps, which splits
+    it in two.
+    """
+    if full:
+        o = off % n
+        return o, n, 0, 0, o, n - o
+    lo = max(0, off)
+    hi = max(lo, min(wl, wl + off))
+    return lo, hi, lo - off, 0, 0, 0
+
+
+@numba.njit(cache=True)
+def _add_shifted(dst: FloatArray, src: FloatArray, weight: float, roff: int, coff: int,
+                 fullr: bool, fullc: bool) -> None:
+    """``dst[a, b] += weight * src[a - roff, b - coff]`` on the window (wrapped on full axes).
+
+    Cells whose source lies outside a partial window axis get nothing (the source is zero
+    there). Branch-free inner loops over contiguous rows.
+    """
+    wr, wc = dst.shape
+    rs = _segments(roff, wr, fullr, wr)
+    cs = _segments(coff, wc, fullc, wc)
+    for i in range(2):
+        r_lo, r_hi, r_src = rs[3 * i], rs[3 * i + 1], rs[3 * i + 2]
+        for j in range(2):
+            c_lo, c_hi, c_src = cs[3 * j], cs[3 * j + 1], cs[3 * j + 2]
+            dc = c_src - c_lo
+            for a in range(r_lo, r_hi):
+                drow = dst[a]
+                srow = src[a - r_lo + r_src]
+                for b in range(c_lo, c_hi):
+                    drow[b] += weight * srow[b + dc]
+
+
+@numba.njit(cache=True)
 def sheet_iterate_local(
     x: FloatArray,
     bbox: IntArray,
@@ -261,74 +301,58 @@ def sheet_iterate_local(
     cf = flat[m : 2 * m].reshape((wr, wc))
     tmp = flat[2 * m : 3 * m].reshape((wr, wc))
     tot = flat[3 * m : 4 * m].reshape((wr, wc))
-    # gather X into the window
+    flat[m : 4 * m] = 0.0
+    # gather X into the window (the window's columns wrap at most once: c0 mod nc + wc < 2 nc)
+    cm = c0 % nc
+    split = min(wc, nc - cm)
     for a in range(wr):
-        ra = (r0 + a) % nr
-        for b in range(wc):
-            xl[a, b] = x[ra, (c0 + b) % nc]
-    # 1. copy and shift, bilinear (eq. 4-5), C_f = gamma * C
-    wy0 = 1.0 - fy
-    wx0 = 1.0 - fx
+        row = x[(r0 + a) % nr]
+        dst = xl[a]
+        for b in range(split):
+            dst[b] = row[cm + b]
+        for b in range(split, wc):
+            dst[b] = row[cm + b - nc]
+    # 1. copy and shift, bilinear (eq. 4-5): C = sum of the four weighted neighbours, C_f = gamma * C
+    for p in range(2):
+        wy = 1.0 - fy if p == 0 else fy
+        if wy == 0.0:
+            continue
+        for q in range(2):
+            wx = 1.0 - fx if q == 0 else fx
+            if wx == 0.0:
+                continue
+            _add_shifted(cf, xl, wy * wx, ky + p, kx + q, fullr, fullc)
     for a in range(wr):
+        crow = cf[a]
         for b in range(wc):
-            acc = 0.0
-            for p in range(2):
-                wy = wy0 if p == 0 else fy
-                if wy == 0.0:
-                    continue
-                sa = a - ky - p
-                if fullr:
-                    sa %= nr
-                elif sa < 0 or sa >= wr:
-                    continue
-                for q in range(2):
-                    wx = wx0 if q == 0 else fx
-                    if wx == 0.0:
-                        continue
-                    sb = b - kx - q
-                    if fullc:
-                        sb %= nc
-                    elif sb < 0 or sb >= wc:
-                        continue
-                    acc += wy * wx * xl[sa, sb]
-            cf[a, b] = gamma * acc
-    # 2. excitation: separable wrapped convolution with the Gaussian kernel (eq. 6)
-    for a in range(wr):
-        for b in range(wc):
-            acc = 0.0
-            for d in range(-ec, ec + 1):
-                sb = b - d
-                if fullc:
-                    sb %= nc
-                elif sb < 0 or sb >= wc:
-                    continue
-                acc += kern_c[d + ec] * cf[a, sb]
-            tmp[a, b] = acc
+            crow[b] = gamma * crow[b]
+    # 2. excitation: separable wrapped convolution with the Gaussian kernel (eq. 6),
+    #    columns into tmp, then rows into tot
+    for d in range(-ec, ec + 1):
+        _add_shifted(tmp, cf, kern_c[d + ec], 0, d, fullr, fullc)
+    for d in range(-er, er + 1):
+        _add_shifted(tot, tmp, kern_r[d + er], d, 0, fullr, fullc)
     total = 0.0
     for a in range(wr):
+        xrow = xl[a]
+        crow = cf[a]
+        trow = tot[a]
         for b in range(wc):
-            acc = 0.0
-            for d in range(-er, er + 1):
-                sa = a - d
-                if fullr:
-                    sa %= nr
-                elif sa < 0 or sa >= wr:
-                    continue
-                acc += kern_r[d + er] * tmp[sa, b]
-            t = xl[a, b] + cf[a, b] + acc
-            tot[a, b] = t
+            t = xrow[b] + crow[b] + trow[b]
+            trow[b] = t
             total += t
     # 3. global inhibition (eq. 7) and 4. rectification + L2 normalisation (eq. 3)
     mu = phi * total
     ss = 0.0
     for a in range(wr):
+        trow = tot[a]
         for b in range(wc):
-            t = tot[a, b] - mu
+            t = trow[b] - mu
             if t > 0.0:
-                tot[a, b] = t
+                trow[b] = t
                 ss += t * t
             else:
-                tot[a, b] = 0.0
+                trow[b] = 0.0
     norm = math.sqrt(ss)
     if not (norm > 0.0 and math.isfinite(norm)):
         return False
@@ -336,10 +360,12 @@ def sheet_iterate_local(
     occ_r = np.zeros(wr, dtype=np.bool_)
     occ_c = np.zeros(wc, dtype=np.bool_)
     for a in range(wr):
-        ra = (r0 + a) % nr
+        row = x[(r0 + a) % nr]
+        trow = tot[a]
         for b in range(wc):
-            val = tot[a, b] * inv
-            x[ra, (c0 + b) % nc] = val
+            val = trow[b] * inv
+            cb = cm + b
+            row[cb if cb < nc else cb - nc] = val
             if val > 0.0:
                 occ_r[a] = True
                 occ_c[b] = True
@@ -360,23 +386,61 @@ def bbox_of(x: FloatArray) -> IntArray:
 # --------------------------------------------------------------------------------------------
 # decoding
 # --------------------------------------------------------------------------------------------
+#: Indices between two exact sines and cosines in :func:`_trig_run` (the rotation in between
+#: adds at most about 1e-15 per index).
+_TRIG_EXACT_EVERY = 16
+
+
+@numba.njit(cache=True)
+def _trig_run(start: int, count: int, n: int, sn: FloatArray, cs: FloatArray) -> None:
+    """``sn[i], cs[i] = sin, cos(2 pi (start + i) / n)`` for ``i < count``, by rotation.
+
+    Every :data:`_TRIG_EXACT_EVERY`-th angle is computed exactly; the ones in between are the
+    previous one rotated by ``2 pi / n`` (two multiply-adds per value instead of two calls).
+    """
+    step = 2.0 * math.pi / n
+    cd = math.cos(step)
+    sd = math.sin(step)
+    for i in range(count):
+        if i % _TRIG_EXACT_EVERY == 0:
+            ang = 2.0 * math.pi * ((start + i) % n) / n
+            sn[i] = math.sin(ang)
+            cs[i] = math.cos(ang)
+        else:
+            sn[i] = sn[i - 1] * cd + cs[i - 1] * sd
+            cs[i] = cs[i - 1] * cd - sn[i - 1] * sd
+
+
 @numba.njit(cache=True)
 def _decode_axis_window(x: FloatArray, bbox: IntArray, axis: int) -> float:
-    """Circular mean (neurons, in [0, n)) of the marginal of ``x`` along ``axis`` (0 rows, 1 cols)."""
+    """Circular mean (neurons, in [0, n)) of the marginal of ``x`` along ``axis`` (0 rows, 1 cols).
+
+    Only the support box is read; the sines and cosines of its rows or columns come from
+    :func:`_trig_run`.
+    """
     nr, nc = x.shape
     n = nr if axis == 0 else nc
+    c0 = bbox[2] % nc
+    split = min(bbox[3], nc - c0)
+    count = bbox[1] if axis == 0 else bbox[3]
+    sn = np.empty(count)
+    cs = np.empty(count)
+    _trig_run(bbox[0] % nr if axis == 0 else c0, count, n, sn, cs)
     s = 0.0
     c = 0.0
     for a in range(bbox[1]):
-        ra = (bbox[0] + a) % nr
+        row = x[(bbox[0] + a) % nr]
+        rs = 0.0
         for b in range(bbox[3]):
-            cb = (bbox[2] + b) % nc
-            val = x[ra, cb]
-            if val != 0.0:
-                idx = ra if axis == 0 else cb
-                ang = 2.0 * math.pi * idx / n
-                s += val * math.sin(ang)
-                c += val * math.cos(ang)
+            val = row[c0 + b if b < split else c0 + b - nc]
+            if axis == 0:
+                rs += val
+            else:
+                s += val * sn[b]
+                c += val * cs[b]
+        if axis == 0:
+            s += rs * sn[a]
+            c += rs * cs[a]
     pos = math.atan2(s, c) * n / (2.0 * math.pi)
     if pos < 0.0:
         pos += n
