@@ -1,4 +1,7 @@
-"""Core benchmark: tracker steps/s on KITTI 00, sheet update cost vs N, peak memory.
+"""Core benchmark: tracker steps/s on KITTI 00, sheet update cost vs N, peak memory, and the
+shipped network parameters against ``network=default`` (``shipped_over_default_speed``, side by
+side in this process) with a breakdown of a step's time per phase for both sets
+(``phases_us_per_step``; docs/performance.md).
 
 Run with ``make bench`` (or ``.venv/bin/python bench/bench_core.py``). Every compiled figure is
 printed beside the plain-numpy reference measured in the same run. Results go to
@@ -8,6 +11,7 @@ printed beside the plain-numpy reference measured in the same run. Results go to
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import subprocess
@@ -17,14 +21,18 @@ from pathlib import Path
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
+import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from mcan.errors import ConfigError, NetworkCollapseError
 from mcan.io import load_kitti_drive
 from mcan.metrics import paper_ate_per_m
-from mcan.network import bbox_of, excitation_kernel, sheet_iterate_full, sheet_iterate_local
+from mcan.network import _decode_axis_window, bbox_of, excitation_kernel, sheet_iterate_full, sheet_iterate_local
 from mcan.reference import run_reference
-from mcan.tracker import Tracker, TrackerConfig
+from mcan.tracker import Tracker, TrackerConfig, _compensate
 
 ROOT = Path(__file__).resolve().parents[1]
 KITTI = ROOT.parent / "shared" / "data" / "kitti" / "poses" / "00.txt"
@@ -119,12 +127,192 @@ def peak_rss_mb() -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
+# ------------------------------------------------------------------------------------------------
+# shipped parameter set against network=default, and where a step's time goes
+# ------------------------------------------------------------------------------------------------
+def shipped_network() -> str:
+    """Name of the network preset conf/config.yaml selects (the shipped set)."""
+    import yaml
+
+    for entry in yaml.safe_load((ROOT / "conf" / "config.yaml").read_text())["defaults"]:
+        if isinstance(entry, dict) and "network" in entry:
+            return str(entry["network"])
+    raise SystemExit("conf/config.yaml: no network entry in its defaults")
+
+
+def network_tracker(name: str, d) -> Tracker:
+    """Multiscale tracker (paper architecture) with the parameters of conf/network/<name>.yaml."""
+    from pipeline.files import load_network_yaml
+
+    sheet, ring = load_network_yaml(ROOT / "conf" / "network" / f"{name}.yaml")
+    return Tracker(TrackerConfig.multiscale(sheet=sheet, ring=ring), x0=d.x[0], y0=d.y[0], heading0=d.heading[0])
+
+
+def cpu_s(fn) -> float:
+    """CPU time of this process spent in ``fn()`` (s): other processes on the machine do not count."""
+    t = time.process_time()
+    fn()
+    return time.process_time() - t
+
+
+def side_by_side_speed(d, names: tuple[str, str], repeats: int = 7) -> dict[str, float]:
+    """Track ``d`` with both parameter sets in this process, interleaved, ``repeats`` times each.
+
+    Returns per set the steps/s of its fastest run, and ``ratio``: the median over the repeats
+    of ``time(names[1]) / time(names[0])``, i.e. the speed of ``names[0]`` relative to ``names[1]``.
+    """
+    trackers = {n: network_tracker(n, d) for n in names}
+    runs: dict[str, list[float]] = {n: [] for n in names}
+    for tr in trackers.values():
+        tr.run(d.v[:10], d.w[:10])  # compile
+    for _ in range(repeats):
+        for n, tr in trackers.items():
+            tr.reset(x0=d.x[0], y0=d.y[0], heading0=d.heading[0])
+            runs[n].append(cpu_s(lambda tr=tr: tr.run(d.v, d.w)))
+    a, b = (np.asarray(runs[n]) for n in names)
+    out = {f"{n}_steps_per_s": d.n_steps / min(runs[n]) for n in names}
+    out["ratio"] = float(np.median(b / a))
+    return out
+
+
+@intrinsic
+def _cycles(typingctx):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """The CPU's cycle counter (``llvm.readcyclecounter``: the time-stamp counter on x86)."""
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.IntType(64), []),
+                                            "llvm.readcyclecounter")
+        return builder.call(fn, [])
+    return numba.types.uint64(), codegen
+
+
+#: Phases of a tracker step, in the order of :func:`_timed_steps`' cycle columns.
+PHASES = ("ring", "ring_decoding", "sheet_update", "sheet_decoding", "bookkeeping")
+
+
+@numba.njit(cache=True)
+def _timed_steps(v, w, ring_x, ring_bb, ring_kr, ring_kc, ring_gamma, ring_phi, ring_iters, ring_work,
+                 ring_tab_d, ring_tab_c, sheets, bbs, kern, gamma, phi, iters, work, tab_d, tab_c,
+                 scales, dec, dec0, wraps, origin, out_x, out_y, cyc):  # pragma: no cover
+    """The step of :func:`mcan.tracker._run_steps` (no snapshots, no collapse checks) with the
+    cycle counter read between its phases: ``cyc[t]`` = cycles of each of :data:`PHASES`."""
+    n_ring = ring_x.shape[1]
+    n = sheets.shape[1]
+    m = scales.size
+    for t in range(v.size):
+        c0 = _cycles()
+        cmd = _compensate(w[t] * n_ring / (2.0 * math.pi), ring_tab_d, ring_tab_c) / ring_iters
+        for _ in range(ring_iters):
+            sheet_iterate_local(ring_x, ring_bb, cmd, 0.0, ring_gamma, ring_phi, ring_kr, ring_kc, ring_work)
+        c1 = _cycles()
+        ring_pos = _decode_axis_window(ring_x, ring_bb, 1)
+        c2 = _cycles()
+        dh = (ring_pos - origin[3] + n_ring / 2.0) % n_ring - n_ring / 2.0
+        heading = origin[2] + origin[4] + dh * 2.0 * math.pi / n_ring
+        origin[4] += dh * 2.0 * math.pi / n_ring
+        origin[3] = ring_pos
+        c3 = _cycles()
+        k = m - 1
+        for j in range(m):
+            if abs(v[t]) <= scales[j]:
+                k = j
+                break
+        d = v[t] / scales[k]
+        cx = _compensate(d * math.cos(heading), tab_d, tab_c) / iters
+        cy = _compensate(d * math.sin(heading), tab_d, tab_c) / iters
+        for _ in range(iters):
+            sheet_iterate_local(sheets[k], bbs[k], cx, cy, gamma, phi, kern, kern, work)
+        c4 = _cycles()
+        new_x = _decode_axis_window(sheets[k], bbs[k], 1)
+        new_y = _decode_axis_window(sheets[k], bbs[k], 0)
+        c5 = _cycles()
+        for axis in range(2):
+            new = new_x if axis == 0 else new_y
+            delta = new - dec[k, axis]
+            if delta > n / 2.0:
+                wraps[k, axis] -= 1
+            elif delta < -n / 2.0:
+                wraps[k, axis] += 1
+            dec[k, axis] = new
+        px = origin[0]
+        py = origin[1]
+        for j in range(m):
+            px += scales[j] * (dec[j, 0] + n * wraps[j, 0] - dec0[j, 0])
+            py += scales[j] * (dec[j, 1] + n * wraps[j, 1] - dec0[j, 1])
+        out_x[t] = px
+        out_y[t] = py
+        c6 = _cycles()
+        cyc[t, 0] = c1 - c0
+        cyc[t, 1] = c2 - c1
+        cyc[t, 2] = c4 - c3
+        cyc[t, 3] = c5 - c4
+        cyc[t, 4] = (c3 - c2) + (c6 - c5)
+
+
+def phase_breakdown(name: str, d, repeats: int = 5) -> dict[str, float]:
+    """Where a step's time goes, parameter set ``name`` on drive ``d`` (us/step per phase).
+
+    The step is replayed by :func:`_timed_steps`, which reads the cycle counter between the
+    phases: ``ring`` (gain compensation and the ring's iterations), ``ring_decoding`` (its
+    circular mean), ``sheet_update`` (scale selection, gain compensation and the selected
+    sheet's window iterations), ``sheet_decoding`` (the circular means of the moved sheet's two
+    axes) and ``bookkeeping`` (heading unwrapping, wraparound buffers, the position sum).
+    Steps another process interrupted (more than 5x the median step's cycles) are left out; the
+    shares of the remaining cycles are scaled to ``step_us``, the CPU time per step of
+    :meth:`Tracker.run` (fastest of ``repeats``; it also writes the outputs). The replay's
+    positions must equal :meth:`Tracker.run`'s (else this raises).
+    """
+    tr = network_tracker(name, d)
+    cfg = tr.config
+    start = dict(x0=d.x[0], y0=d.y[0], heading0=d.heading[0])
+    tr.run(d.v[:10], d.w[:10])  # compile
+    step_s = math.inf
+    for _ in range(repeats):
+        tr.reset(**start)
+        step_s = min(step_s, cpu_s(lambda: tr.run(d.v, d.w)))
+    tr.reset(**start)
+    ref = tr.run(d.v, d.w)
+    (ring_d, ring_c), (sheet_d, sheet_c) = tr._tables
+    cyc = np.zeros((d.n_steps, len(PHASES)), np.uint64)
+    total = np.zeros(len(PHASES))
+    for _ in range(repeats):
+        tr.reset(**start)
+        x, y = np.empty(d.n_steps), np.empty(d.n_steps)
+        _timed_steps(d.v, d.w, tr._ring, tr._ring_bb, tr._ring_kr, tr._ring_kc, cfg.ring.gamma, cfg.ring.phi,
+                     cfg.ring.iterations, tr._ring_work, ring_d, ring_c, tr._sheets, tr._bbs, tr._kern,
+                     cfg.sheet.gamma, cfg.sheet.phi, cfg.sheet.iterations, tr._work, sheet_d, sheet_c,
+                     tr._scales, tr._dec, tr._dec0, tr._wraps, tr._origin, x, y, cyc)
+        if not (np.array_equal(x, ref.x[1:]) and np.array_equal(y, ref.y[1:])):
+            raise RuntimeError(f"phase replay of {name} differs from Tracker.run")
+        per_step = cyc.sum(axis=1).astype(np.float64)
+        keep = per_step <= 5.0 * np.median(per_step)
+        total += cyc[keep].sum(axis=0)
+    share = total / total.sum()
+    out = {"step_us": step_s / d.n_steps * 1e6}
+    out.update({f"{p}_us": float(out["step_us"] * f) for p, f in zip(PHASES, share, strict=True)})
+    return out
+
+
+def speed_of_parameter_sets(d) -> dict[str, object]:
+    """``shipped_over_default_speed`` (side by side, one process) and a phase breakdown per set."""
+    shipped = shipped_network()
+    res: dict[str, object] = {"shipped_network": shipped}
+    side = side_by_side_speed(d, (shipped, "default"))
+    res["shipped_over_default_speed"] = side["ratio"]
+    res["shipped_steps_per_s_cpu"] = side[f"{shipped}_steps_per_s"]
+    res["default_steps_per_s_cpu"] = side["default_steps_per_s"]
+    res["phases_us_per_step"] = {name: phase_breakdown(name, d) for name in dict.fromkeys((shipped, "default"))}
+    return res
+
+
 def main() -> int:
     if not KITTI.is_file():
         print(f"skipped: KITTI poses not found at {KITTI} (the ../shared/data folder is absent)")
         return 0
     d = load_kitti_drive(KITTI)
-    res: dict[str, object] = {"machine": machine(), "drive": "kitti/00", "steps": d.n_steps}
+    # the steps/s figures below use the library defaults (= conf/network/default.yaml); the shipped
+    # set is compared with them in shipped_over_default_speed
+    res: dict[str, object] = {"machine": machine(), "drive": "kitti/00", "steps": d.n_steps,
+                              "steps_per_s_network": "default"}
     for name, cfg in (("multiscale", TrackerConfig.multiscale()), ("singlescale", TrackerConfig.single_scale())):
         tr = Tracker(cfg, x0=d.x[0], y0=d.y[0], heading0=d.heading[0])
         tr.run(d.v[:10], d.w[:10])  # compile
@@ -144,6 +332,7 @@ def main() -> int:
         t = time.perf_counter()
         run_reference(tr, d.v[:n_ref], d.w[:n_ref])
         res[f"{name}_numpy_steps_per_s"] = n_ref / (time.perf_counter() - t)
+    res.update(speed_of_parameter_sets(d))
     res["sheet_update_us"] = sheet_update_us(100, full=False)
     res["sheet_update_numpy_us"] = sheet_update_us(100, full=True)
     for n in (100, 200, 400):
@@ -163,8 +352,8 @@ def main() -> int:
     print(f"KITTI 00, {d.n_steps} steps, {d.distance:.0f} m")
     print(f"{'figure':<44}{'compiled':>14}{'plain numpy':>14}{'ratio':>9}")
     rows = [
-        ("multiscale steps/s (4x100x100 + ring)", "multiscale_steps_per_s", "multiscale_numpy_steps_per_s", True),
-        ("single-scale steps/s (200x200 + ring)", "singlescale_steps_per_s", "singlescale_numpy_steps_per_s", True),
+        ("multiscale steps/s, network=default", "multiscale_steps_per_s", "multiscale_numpy_steps_per_s", True),
+        ("single-scale steps/s, network=default", "singlescale_steps_per_s", "singlescale_numpy_steps_per_s", True),
         ("sheet update, N=100 (us)", "sheet_update_us_n100", "sheet_update_numpy_us_n100", False),
         ("sheet update, N=200 (us)", "sheet_update_us_n200", "sheet_update_numpy_us_n200", False),
         ("sheet update, N=400 (us)", "sheet_update_us_n400", "sheet_update_numpy_us_n400", False),
@@ -179,6 +368,12 @@ def main() -> int:
     print(f"{'peak RSS of a KITTI 00 run (MB)':<44}{res['peak_rss_mb']:>14.1f}")
     print(f"ATE/m (paper metric) KITTI 00: multiscale {res['multiscale_ate_per_m']:.5f}, "
           f"single-scale {res['singlescale_ate_per_m']:.5f}")
+    shipped = res["shipped_network"]
+    print(f"shipped set network={shipped} tracks at {res['shipped_over_default_speed']:.2f}x the speed of "
+          f"network=default (KITTI 00, side by side, CPU time)")
+    print(f"{'us per step (CPU time)':<24}" + "".join(f"{p:>16}" for p in ("step", *PHASES)))
+    for name, ph in res["phases_us_per_step"].items():
+        print(f"{'network=' + name:<24}" + "".join(f"{ph[k + '_us']:>16.2f}" for k in ("step", *PHASES)))
     print(f"wrote {OUT}")
     return 0
 

@@ -26,7 +26,7 @@ whose update costs more than ``--max-cost`` times that of the previously shipped
 
 Writes ``outputs/bench/tune_floor.json`` (every trial, the best parameters, the per-set
 errors) and merges ``tune_floor_s`` / ``tune_floor_best`` into ``outputs/bench/bench.json``.
-With ``--write-conf`` the best set is written to ``conf/network/tuned.yaml`` with this command
+With ``--write-conf`` the best set is written to ``conf/network/tuned.yaml`` (``--conf-name``) with this command
 in its header.
 
 Usage::
@@ -120,8 +120,36 @@ def update_cost(sheet: NetworkParams, ring: NetworkParams) -> float:
                  + ring.iterations * (r + 2 * e_r + 2) * (2 * e_r + 1))
 
 
-def evaluate(sheet: NetworkParams, ring: NetworkParams, drives: dict[str, list[Drive]]) -> dict[str, float]:
-    """Mean multiscale paper ATE/m per drive set (infinity if the tracker refuses or collapses)."""
+#: The hand-set defaults (``network=default``): the reference of the step-cost bound.
+DEFAULT_SHEET = NetworkParams(activation_radius=4, excitation_radius=2, gamma=0.5, phi=0.002, iterations=2)
+DEFAULT_RING = NetworkParams(activation_radius=4, excitation_radius=3, gamma=3.0, phi=0.005, iterations=2)
+
+
+def step_cost(sheet: NetworkParams, ring: NetworkParams) -> float:
+    """Cell operations of one tracker step of the compiled update, from the settled bumps' support.
+
+    Closer to the measured time per step than :func:`update_cost` (docs/performance.md): a sheet
+    iteration makes about ``12 + 2 (2E + 1)`` passes over its window of ``(S + 2E + 2)^2`` cells
+    (clearing, gathering, four shift terms, two convolutions, the sum, rectification,
+    scattering), a ring iteration ``13 + (2E + 1)`` over ``S + 2E + 2`` cells; decoding reads the
+    support twice per axis and takes a sine and cosine (counted as 20) per row and column.
+    Deterministic (no timing), so the search is repeatable.
+    """
+    from mcan.calibration import settled_bump
+    from mcan.network import bbox_of
+
+    s = int(bbox_of(settled_bump(sheet, (100, 100)))[1])
+    r = int(bbox_of(settled_bump(ring, (1, 360), ring=True))[3])
+    e_s, e_r = sheet.excitation_radius, ring.excitation_radius
+    sheet_it = (s + 2 * e_s + 2) ** 2 * (12 + 2 * (2 * e_s + 1))
+    ring_it = (r + 2 * e_r + 2) * (13 + 2 * e_r + 1)
+    return float(sheet.iterations * sheet_it + ring.iterations * ring_it + 4 * s * s + 40 * s + 22 * r)
+
+
+def evaluate(sheet: NetworkParams, ring: NetworkParams, drives: dict[str, list[Drive]],
+             *, worst_drive: bool = False) -> dict[str, float]:
+    """Mean (``worst_drive``: largest) multiscale paper ATE/m per drive set (infinity if the tracker
+    refuses or collapses)."""
     try:
         tracker = Tracker(TrackerConfig.multiscale(sheet=sheet, ring=ring))
     except ConfigError:
@@ -137,14 +165,16 @@ def evaluate(sheet: NetworkParams, ring: NetworkParams, drives: dict[str, list[D
                 errs.append(math.inf)
                 continue
             errs.append(paper_ate_per_m(d.xy, res.xy, d.distance))
-        out[key] = float(np.mean(errs))
+        out[key] = float(np.max(errs) if worst_drive else np.mean(errs))
     return out
 
 
-def _suggest(trial: Any, net: str) -> NetworkParams:
+def _suggest(trial: Any, net: str, fixed: dict[str, float] | None = None) -> NetworkParams:
     vals: dict[str, Any] = {}
     for name, (lo, hi, log) in SPACE[net].items():
-        if name in _INTS:
+        if fixed and f"{net}.{name}" in fixed:
+            vals[name] = int(fixed[f"{net}.{name}"]) if name in _INTS else fixed[f"{net}.{name}"]
+        elif name in _INTS:
             vals[name] = trial.suggest_int(f"{net}.{name}", int(lo), int(hi))
         else:
             vals[name] = trial.suggest_float(f"{net}.{name}", lo, hi, log=log)
@@ -161,11 +191,14 @@ def _write_conf(best: dict[str, Any], command: str, args: argparse.Namespace, ru
         f"Seed {args.seed}, {args.trials} trials ({runtime:.0f} s); objective: the largest mean paper ATE/m over",
         "simulated drive sets on the embedded Helsinki network and random velocities (bench/tune_floor.py),",
         "none of them Table I data; four 100x100 sheets at 0.25/1/4/16 m, 360-neuron ring, gain compensation;",
-        f"update cost at most {args.max_cost:g}x the previous GA-tuned set (this one: {best['relative_cost']:.2f}x).",
+        f"update cost at most {args.max_cost:g}x the previous GA-tuned set (this one: {best['relative_cost']:.2f}x)"
+        + (f"; step cost at most {args.max_step_cost:g}x network=default (this one: "
+           f"{best['step_cost_vs_default']:.2f}x, bench/tune_floor.py step_cost)" if math.isfinite(args.max_step_cost)
+           else "") + ("; each set scored by its worst drive." if args.worst_drive else "."),
         f"Best objective {best['objective']:.3e} ({errs}).",
     ]
     text = network_yaml_text(NetworkParams(**best["sheet"]), NetworkParams(**best["ring"]), header)
-    (ROOT / "conf" / "network" / "tuned.yaml").write_text(text)
+    (ROOT / "conf" / "network" / f"{args.conf_name}.yaml").write_text(text)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -178,7 +211,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=900.0, help="stop after this many seconds")
     p.add_argument("--max-cost", type=float, default=1.5,
                    help="largest update cost relative to the previously shipped GA set (update_cost)")
+    p.add_argument("--max-step-cost", type=float, default=math.inf,
+                   help="largest step cost relative to network=default (step_cost); default: no bound")
+    p.add_argument("--worst-drive", action="store_true",
+                   help="score each set by its worst drive instead of its mean")
+    p.add_argument("--fix", nargs="*", default=[], metavar="NET.PARAM=VALUE",
+                   help="parameters not searched, e.g. sheet.iterations=1")
+    p.add_argument("--start", default=None, metavar="NAME",
+                   help="first trial: conf/network/<NAME>.yaml (with --fix applied)")
     p.add_argument("--write-conf", action="store_true", help="write the best set to conf/network/tuned.yaml")
+    p.add_argument("--conf-name", default="tuned", help="with --write-conf: conf/network/<name>.yaml")
     args = p.parse_args(argv)
     command = "python bench/tune_floor.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
     t0 = time.perf_counter()
@@ -186,29 +228,43 @@ def main(argv: list[str] | None = None) -> int:
     records: list[dict[str, Any]] = []
 
     ref_cost = update_cost(GA_SHEET, GA_RING)
+    ref_step = step_cost(DEFAULT_SHEET, DEFAULT_RING)
+
+    fixed = {k: float(v) for k, v in (a.split("=", 1) for a in args.fix)}
 
     def objective(trial: Any) -> float:
-        ring, sheet = _suggest(trial, "ring"), _suggest(trial, "sheet")
+        ring, sheet = _suggest(trial, "ring", fixed), _suggest(trial, "sheet", fixed)
         try:
             cost = update_cost(sheet, ring) / ref_cost
+            speed_cost = step_cost(sheet, ring) / ref_step
         except NetworkCollapseError:  # the bump dies while settling: the tracker refuses it anyway
-            cost = math.inf
-        errs = evaluate(sheet, ring, drives) if cost <= args.max_cost else {k: math.inf for k in drives}
+            cost = speed_cost = math.inf
+        cheap = cost <= args.max_cost and speed_cost <= args.max_step_cost
+        errs = (evaluate(sheet, ring, drives, worst_drive=args.worst_drive) if cheap
+                else {k: math.inf for k in drives})
         worst = max(errs.values())
         records.append({"trial": trial.number, "objective": worst, "errors": errs, "relative_cost": cost,
+                        "step_cost_vs_default": speed_cost,
                         "ring": ring.to_dict(), "sheet": sheet.to_dict()})
-        print(f"trial {trial.number:4d}  worst {worst:.3e}  cost {cost:.2f}  "
+        print(f"trial {trial.number:4d}  worst {worst:.3e}  cost {cost:.2f}  step cost {speed_cost:.2f}  "
               + "  ".join(f"{k} {v:.2e}" for k, v in errs.items())
               + f"  ring {ring.to_dict()}  sheet {sheet.to_dict()}", flush=True)
         return math.log10(worst) if math.isfinite(worst) else 10.0
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(sampler=optuna.samplers.TPESampler(seed=args.seed, n_startup_trials=20))
+    if args.start:
+        from pipeline.files import load_network_yaml
+
+        start_sheet, start_ring = load_network_yaml(ROOT / "conf" / "network" / f"{args.start}.yaml")
+        study.enqueue_trial({f"{net}.{k}": v for net, par in (("ring", start_ring), ("sheet", start_sheet))
+                             for k, v in par.to_dict().items() if f"{net}.{k}" not in fixed})
     study.optimize(objective, n_trials=args.trials, timeout=args.timeout)
     runtime = time.perf_counter() - t0
     best = min(records, key=lambda r: r["objective"])
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "tune_floor.json").write_text(json.dumps({"command": command, "runtime_s": runtime, "best": best,
+    record = OUT / f"tune_floor{'' if args.conf_name == 'tuned' else '_' + args.conf_name}.json"
+    record.write_text(json.dumps({"command": command, "runtime_s": runtime, "best": best,
                                                       "trials": records}, indent=2, default=float) + "\n")
     bench = OUT / "bench.json"
     merged = json.loads(bench.read_text()) if bench.is_file() else {}
@@ -218,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"ring {best['ring']}\nsheet {best['sheet']}")
     if args.write_conf:
         _write_conf(best, command, args, runtime)
-        print("wrote conf/network/tuned.yaml")
+        print(f"wrote conf/network/{args.conf_name}.yaml")
     return 0
 
 
