@@ -10,30 +10,44 @@ else the run's start, plus ``step * dt``).
 
 Rerun draws 2-D views with +y downwards and ignores a transform on a view's own origin, so
 every 2-D view has its content under a child entity ``.../view`` that carries a static y-flip
-(``Transform3D(scale=[1, -1, 1])``): north is up, east right, headings counter-clockwise
-from east. ``/world/view``'s transform also scales and shifts the drive into the trajectory
-view's fixed frame (:func:`world_transform`), so the default layout, stored in every file,
-is the same for all drives of a model and is built once per process (:func:`layout_file`).
-The logged coordinates are the true ones (local frame ``map``, metres, origin in ``/run``).
+(``Transform3D(scale=[1, -1, 1])``, nothing else): north is up, east right, headings
+counter-clockwise from east. The logged coordinates are the true ones, in metres (local frame
+``map``, origin in ``/run``): a hovered point shows its position in metres. The default layout,
+stored in every file, is the same for all drives of a model (with or without a CRS) and is
+built once per process (:func:`layout_file`).
 
-* ``/world/view/truth/path`` (static), ``/world/view/estimate/path/<j>`` (the estimated path,
-  one segment per block, from the block's last step on), ``/world/view/position`` (truth and
-  estimate, per step), ``/world/view/start``.
-* ``/activity/scale<k>/view/bump`` - ``DepthImage`` of sheet ``k``: the bump's support box
-  (zero outside it), placed by its ``Transform3D`` translation (column, row of the box). The
-  sheet is a torus: a box across the sheet's edge is drawn running over that edge (its cell
-  ``(i, j)`` is sheet cell ``((row + i) mod N, (column + j) mod N)``). ``.../view/sheet``
-  outlines the ``N x N`` sheet; ``.../view/colorbar`` the colour scale with its value range.
-  Snapshots only (``full``).
+* ``/world/view/truth/path`` (static); ``/world/view/estimate/path/<j>`` - the estimated path,
+  one entity per block with a row at every snapshot step (every ``snapshot_every`` steps) and
+  at the block's last step, each the block's path from the end of the one before up to that
+  step: the path is complete at every snapshot. The last row of each block is queued last
+  (the block-end mark :data:`pipeline.logs.repair.BLOCK_END` a repair cuts at).
+  ``/world/view/position`` (truth and estimate, per step), ``/world/view/start``;
+  ``/world/view/grid`` - a metric grid (1, 2 or 5 times a power of ten metres, :func:`grid`)
+  and ``/world/view/grid/values`` its values (``E x``, ``N y``, metres from the start).
+* ``/geo`` - for a drive with a CRS (city drives: the network's projected CRS, in the drive's
+  metadata), the same in WGS 84 latitude/longitude for the map view (OpenStreetMap tiles):
+  ``/geo/truth/path`` (static), ``/geo/position`` (per step), ``/geo/estimate/path/<j>`` (as
+  above, queued before the block-end mark).
+* ``/activity/scale<k>/view/bump/<p>`` - ``DepthImage`` of sheet ``k``: the bump's support box
+  (zero outside it) cut on the torus into at most four pieces ``p`` that lie inside the
+  ``N x N`` sheet (:func:`torus_pieces`), each placed by its ``Transform3D`` translation
+  (column, row); a piece a snapshot does not have is cleared (an empty row). ``.../view/sheet``
+  outlines the sheet; ``.../view/colorbar`` the colour scale with its value range. Snapshots
+  only (``full``).
 * ``/hd_ring/view/polar`` - the ring's polar curve, radius ``1 + 0.5 * a / max(a)`` at angle
   ``i * 360 / n`` degrees, where the ring is active (and one neuron either side; elsewhere it
   is the reference circle); ``/hd_ring/view/reference`` the unit circle and compass marks;
   ``/hd_ring/view/heading`` the estimated heading. ``/activity/ring`` - the exact ring
   activity where it is active (``DepthImage`` 1 x W at its first neuron, the translation's
   x; it wraps around the ring). Snapshots only.
-* ``/series`` - per step: position error (m), estimated and true heading, heading error
-  (deg), moving sheet, ``v`` (m/step), ``w`` (rad/step) (:data:`SERIES`); ``/marks`` - the
-  sheet index at scale switches and wraparounds; ``/events`` (text).
+* per step, one entity per plot (:data:`PLOTS`), each with its legend: ``/series`` position
+  error (m), ``/series/heading`` estimated and true heading (deg, wrapped to [-180, 180)),
+  ``/series/heading_error`` (deg), ``/series/sheet`` moving sheet, ``/series/v`` (m/step),
+  ``/series/w`` (rad/step); ``/marks`` - the sheet index at scale switches and wraparounds;
+  ``/events`` (text).
+
+Colours (:data:`COLORS`) have a WCAG contrast ratio of at least 3 against the views and the
+label boxes of both of the viewer's themes (:data:`THEME_BACKGROUNDS`).
 Each block is sent as it arrives and the stream is flushed to the file at least every
 :data:`FLUSH_EVERY_S` seconds, so a killed run loses little (``python -m pipeline.logs
 repair`` completes the file).
