@@ -497,3 +497,28 @@ def test_foxglove_layout_reads_this_projects_topics(full_run: tuple[Path, Any]) 
     assert view["followTf"] in frames and {k.removeprefix("frame:") for k in view["transforms"]} <= frames
     assert {m.frame_id for t in ("/path/estimate", "/path/truth") for _, m in msgs[t]} == {"map"}
     assert {tr.parent_frame_id for _, tf in msgs["/tf"] for tr in tf.transforms} == {"map"}
+
+
+def test_vectorised_encoders_equal_protobufs_own() -> None:
+    """The /tf and map-fix encoders (pb.timestamp_fields, pb.planar_poses) give the bytes the
+    official classes decode to the same times and poses, and that protobuf itself writes."""
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+
+    from pipeline.logs import pb
+
+    rng = np.random.default_rng(11)
+    ns = np.concatenate(([0, 1, 999_999_999, 10**9, -1, -2_500_000_001], rng.integers(0, 2**62, 500),
+                         1_700_000_000_500_000_000 + 100_000_000 * np.arange(40)))
+    x, y, h = rng.normal(0.0, 500.0, (3, ns.size))
+    poses = pb.split_rows(pb.planar_poses(4, 5, x, y, h))
+    seen = 0
+    for idx, rows in pb.timestamp_fields(1, ns):
+        for i, stamp in zip(idx.tolist(), pb.split_rows(rows), strict=True):
+            got = FrameTransform.FromString(stamp + poses[i])
+            want = FrameTransform()
+            want.timestamp.FromNanoseconds(int(ns[i]))
+            want.translation.x, want.translation.y = x[i], y[i]
+            want.rotation.z, want.rotation.w = math.sin(h[i] / 2), math.cos(h[i] / 2)
+            assert got == want and stamp == FrameTransform(timestamp=want.timestamp).SerializeToString(), ns[i]
+            seen += 1
+    assert seen == ns.size

@@ -46,7 +46,6 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import struct
 import warnings
 from pathlib import Path
 from typing import Any
@@ -134,7 +133,7 @@ _POSE_LEN = len(pb.planar_pose(_TF_TRANSLATION, _TF_ROTATION, 0.0, 0.0, 0.0))
 assert _TRANSFORMS < 16 and max(len(f) for f in _TF_FRAMES) + _POSE_LEN + 14 < 128  # one-byte tags and lengths
 _FIX_STAMP = pb.field_number(LocationFix, "timestamp")
 _FIX_FRAMES = tuple(pb.field_bytes(pb.field_number(LocationFix, "frame_id"), f) for f in (b"base_link", b"truth"))
-_LATLON = struct.Struct("<BdBd")  # latitude, longitude (doubles: wire type 1)
+_LATLON = np.dtype({"names": ["lat_tag", "lat", "lon_tag", "lon"], "formats": ["u1", "<f8", "u1", "<f8"]})
 _LAT_TAG, _LON_TAG = (pb.field_number(LocationFix, f) << 3 | 1 for f in ("latitude", "longitude"))
 _POSES_STAMP, _POSES = pb.field_number(PosesInFrame, "timestamp"), pb.field_number(PosesInFrame, "poses")
 _MAP_FRAME = pb.field_bytes(pb.field_number(PosesInFrame, "frame_id"), b"map")
@@ -260,7 +259,7 @@ class McapSink:
 
     def _add(self, topic: str, ns: int, data: bytes) -> None:
         """One message (``log_time = publish_time = ns``; the channel counts the sequence)."""
-        self._ch[topic].log(data, log_time=ns)
+        self._ch[topic].base.log(data, ns, None)  # bytes: the SDK's own call, without its type checks
 
     def _poses(self, topic: str, ns: int, x: np.ndarray, y: np.ndarray, h: np.ndarray) -> None:
         head = PosesInFrame(frame_id="map")
@@ -296,30 +295,38 @@ class McapSink:
         """``/tf`` and the map fixes at the steps ``at`` (indices into the block)."""
         meta = self._meta
         assert meta is not None
-        times = ns[at].tolist()
-        stamps = [pb.timestamp(_TF_STAMP, t) for t in times]
-        (est, e_len), (tru, t_len) = ((f, len(f) + _POSE_LEN) for f in _TF_FRAMES)
-        pose, log, tag = pb.planar_pose, self._ch["/tf"].log, _TRANSFORMS << 3 | 2
-        for t, stamp, ex, ey, eh, tx, ty, th in zip(
-                times, stamps, b.est_x[at].tolist(), b.est_y[at].tolist(), b.est_heading[at].tolist(),
-                b.true_x[at].tolist(), b.true_y[at].tolist(), b.true_heading[at].tolist(), strict=True):
-            k = len(stamp)  # two FrameTransform fields, their lengths < 128 (one byte each)
-            log(b"".join((bytes((tag, k + e_len)), stamp, est, pose(_TF_TRANSLATION, _TF_ROTATION, ex, ey, eh),
-                          bytes((tag, k + t_len)), stamp, tru, pose(_TF_TRANSLATION, _TF_ROTATION, tx, ty, th))),
-                log_time=t)
-        if self._to_lonlat is None or at.size == 0:
+        n, times = at.size, ns[at].tolist()
+        pose = (pb.planar_poses(_TF_TRANSLATION, _TF_ROTATION, b.est_x[at], b.est_y[at], b.est_heading[at]),
+                pb.planar_poses(_TF_TRANSLATION, _TF_ROTATION, b.true_x[at], b.true_y[at], b.true_heading[at]))
+
+        def transforms(idx: np.ndarray, stamp: np.ndarray) -> np.ndarray:
+            """Rows of two FrameTransform fields (their lengths < 128: one byte)."""
+            cols = []
+            for frames, p in zip(_TF_FRAMES, pose, strict=True):
+                cols += [_const(idx.size, bytes((_TRANSFORMS << 3 | 2, stamp.shape[1] + len(frames) + _POSE_LEN))),
+                         stamp, _const(idx.size, frames), p[idx]]
+            return np.hstack(cols)
+
+        log = self._ch["/tf"].base.log
+        for t, msg in zip(times, _stamped_rows(_TF_STAMP, ns[at], transforms), strict=True):
+            log(msg, t, None)
+        if self._to_lonlat is None or n == 0:
             return
         ox, oy = meta.origin
-        n = at.size
         lon, lat = self._to_lonlat.transform(np.concatenate((b.est_x[at], b.true_x[at])) + ox,
                                              np.concatenate((b.est_y[at], b.true_y[at])) + oy)
-        fixes = [pb.timestamp(_FIX_STAMP, t) for t in times]
-        pack = _LATLON.pack
-        for topic, frame, lo, la in (("/location/estimate", _FIX_FRAMES[0], lon[:n], lat[:n]),
-                                     ("/location/truth", _FIX_FRAMES[1], lon[n:], lat[n:])):
-            log = self._ch[topic].log
-            for t, stamp, x, y in zip(times, fixes, lo.tolist(), la.tolist(), strict=True):
-                log(stamp + frame + pack(_LAT_TAG, y, _LON_TAG, x), log_time=t)
+        for k, (topic, frame) in enumerate(zip(("/location/estimate", "/location/truth"), _FIX_FRAMES, strict=True)):
+            rec = np.empty(n, _LATLON)
+            rec["lat_tag"], rec["lon_tag"] = _LAT_TAG, _LON_TAG
+            rec["lat"], rec["lon"] = lat[k * n : (k + 1) * n], lon[k * n : (k + 1) * n]
+            latlon = rec.view(np.uint8).reshape(n, -1)
+
+            def fix(idx: np.ndarray, stamp: np.ndarray, _f: bytes = frame, _ll: np.ndarray = latlon) -> np.ndarray:
+                return np.hstack((stamp, _const(idx.size, _f), _ll[idx]))
+
+            log = self._ch[topic].base.log
+            for t, msg in zip(times, _stamped_rows(_FIX_STAMP, ns[at], fix), strict=True):
+                log(msg, t, None)
 
     def _metrics(self, b: StepBlock, ns: np.ndarray, tick: np.ndarray) -> None:
         """``/metrics`` at the ticks."""
@@ -431,6 +438,21 @@ class McapSink:
         finally:
             w.close()  # the summary: what the file holds
             self._ch.clear()
+
+
+def _const(n: int, data: bytes) -> np.ndarray:
+    """``data`` as ``n`` equal rows of a byte matrix."""
+    return np.broadcast_to(np.frombuffer(data, np.uint8), (n, len(data)))
+
+
+def _stamped_rows(number: int, ns: np.ndarray, build: Any) -> list[bytes]:
+    """One message per time of ``ns``: ``build(indices, stamps)`` gives the byte rows of the
+    messages at ``indices`` from their timestamp fields (``number``), grouped by length."""
+    out = [b""] * ns.size
+    for idx, stamp in pb.timestamp_fields(number, ns):
+        for i, row in zip(idx.tolist(), pb.split_rows(build(idx, stamp)), strict=True):
+            out[i] = row
+    return out
 
 
 def _protobuf_schema(message: type[Message]) -> foxglove.Schema:

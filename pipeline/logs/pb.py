@@ -49,9 +49,12 @@ __all__ = [
     "field_number",
     "packed",
     "planar_pose",
+    "planar_poses",
     "points_blob",
     "poses_blob",
+    "split_rows",
     "timestamp",
+    "timestamp_fields",
     "varint",
 ]
 
@@ -250,3 +253,65 @@ def planar_pose(translation: int, rotation: int, x: float, y: float, heading: fl
     half = 0.5 * heading
     return _PLANAR.pack(translation << 3 | 2, 18, 1 << 3 | 1, x, 2 << 3 | 1, y,
                         rotation << 3 | 2, 18, 3 << 3 | 1, math.sin(half), 4 << 3 | 1, math.cos(half))
+
+
+#: One :func:`planar_pose` record (translation then rotation), as numpy lays it out.
+_PLANAR_DTYPE = np.dtype({"names": ["tt", "tl", "xt", "x", "yt", "y", "rt", "rl", "zt", "z", "wt", "w"],
+                          "formats": ["u1", "u1", "u1", "<f8", "u1", "<f8", "u1", "u1", "u1", "<f8", "u1", "<f8"]})
+assert _PLANAR_DTYPE.itemsize == _PLANAR.size
+
+
+def planar_poses(translation: int, rotation: int, x: np.ndarray, y: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """:func:`planar_pose` of every element, as an ``(n, 40)`` byte matrix (one row per pose)."""
+    rec = np.empty(np.size(x), _PLANAR_DTYPE)
+    rec["tt"], rec["tl"], rec["xt"], rec["yt"] = translation << 3 | 2, 18, 1 << 3 | 1, 2 << 3 | 1
+    rec["rt"], rec["rl"], rec["zt"], rec["wt"] = rotation << 3 | 2, 18, 3 << 3 | 1, 4 << 3 | 1
+    half = 0.5 * np.asarray(heading, dtype=np.float64)
+    rec["x"], rec["y"], rec["z"], rec["w"] = x, y, np.sin(half), np.cos(half)
+    return rec.view(np.uint8).reshape(-1, _PLANAR.size)
+
+
+def _varints(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Varints of non-negative integers: ``(n, 10)`` bytes (left-aligned) and their lengths."""
+    v = v.astype(np.uint64)
+    length = np.ones(v.shape, np.int64)
+    top = int(v.max()) if v.size else 0
+    for j in range(1, 10):
+        if top < 1 << (7 * j):
+            break
+        length += v >= np.uint64(1 << (7 * j))
+    out = np.zeros((v.size, 10), np.uint8)
+    for j in range(int(length.max()) if v.size else 0):
+        low = ((v >> np.uint64(7 * j)) & np.uint64(0x7F)).astype(np.uint8)
+        out[:, j] = low | ((j < length - 1).astype(np.uint8) << 7)
+    return out, length
+
+
+def timestamp_fields(number: int, ns: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`timestamp` of every element of ``ns``, grouped by length: ``(indices, fields)`` with
+    ``fields`` an ``(len(indices), w)`` byte matrix (tag, length, body; field ``number`` < 16)."""
+    ns = np.asarray(ns, dtype=np.int64)
+    if number >= 16:
+        raise ValueError(f"timestamp_fields: field number {number} >= 16 (use timestamp)")
+    before = ns < 0  # before 1970: one by one (10-byte varints)
+    out = [(np.array([i]), np.frombuffer(timestamp(number, int(ns[i])), np.uint8)[None, :])
+           for i in np.flatnonzero(before).tolist()]
+    sec, nanos = np.divmod(np.maximum(ns, 0), 1_000_000_000)
+    (sv, sl), (nv, nl) = _varints(sec), _varints(nanos)
+    sl, nl = np.where(sec > 0, sl, 0), np.where(nanos > 0, nl, 0)
+    for a, b in sorted(set(zip(sl[~before].tolist(), nl[~before].tolist(), strict=True))):
+        idx = np.flatnonzero((sl == a) & (nl == b) & ~before)
+        k = (a + 1 if a else 0) + (b + 1 if b else 0)
+        cols = [np.full((idx.size, 1), number << 3 | 2, np.uint8), np.full((idx.size, 1), k, np.uint8)]
+        if a:
+            cols += [np.full((idx.size, 1), 0x08, np.uint8), sv[idx, :a]]
+        if b:
+            cols += [np.full((idx.size, 1), 0x10, np.uint8), nv[idx, :b]]
+        out.append((idx, np.hstack(cols)))
+    return out
+
+
+def split_rows(rows: np.ndarray) -> list[bytes]:
+    """The rows of a byte matrix as separate ``bytes``."""
+    buf, w = rows.tobytes(), rows.shape[1]
+    return [buf[i : i + w] for i in range(0, len(buf), w)]
