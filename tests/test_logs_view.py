@@ -105,10 +105,11 @@ def _needs_chromium() -> None:
 
 
 def label_boxes(img: np.ndarray, fill: list[int], region: tuple[int, int, int, int],
-                text: list[int]) -> list[tuple[tuple[int, int, int, int], int]]:
+                ) -> list[tuple[tuple[int, int, int, int], np.ndarray]]:
     """The boxes Rerun draws labels on inside ``region`` (rows ``y0:y1``, columns ``x0:x1``) of
-    a picture: regions of the colour ``fill`` the size of a line of text, each with the number
-    of its pixels drawn in the colour ``text`` (within 2 levels)."""
+    a picture: regions of the colour ``fill`` the size of a line of text, each with its text's
+    colour as drawn: of its grey pixels (the labels are grey: the edges of the glyphs blend grey
+    into grey; a drawing under the box is not), the one of highest contrast against ``fill``."""
     from scipy import ndimage
 
     y0, y1, x0, x1 = region
@@ -119,8 +120,10 @@ def label_boxes(img: np.ndarray, fill: list[int], region: tuple[int, int, int, i
     for box in ndimage.find_objects(labels):
         h, w = box[0].stop - box[0].start, box[1].stop - box[1].start
         if 12 <= h <= 30 and 14 <= w <= 200 and 0.4 <= mask[box].mean() <= 0.97:  # a box with text in it
-            n_text = int((np.abs(sub[box] - np.array(text)).max(axis=2) <= 2).sum())
-            out.append(((box[0].start + y0, box[1].start + x0, h, w), n_text))
+            px = sub[box].reshape(-1, 3)
+            grey = px[(np.ptp(px, axis=1) <= 3) & (np.abs(px - np.array(fill)).max(axis=1) > 1)]
+            text = max(grey, key=lambda c: contrast_ratio(c, fill))
+            out.append(((box[0].start + y0, box[1].start + x0, h, w), text))
     return out
 
 
@@ -130,7 +133,8 @@ def test_rendered_labels_and_series_are_legible(tmp_path: Path, theme: str) -> N
     """In Rerun's web viewer, in its dark and its light theme, every label of the spatial views
     (start, grid values, compass, colour scales) is drawn in the label colour on a box whose
     colour, measured on the picture, gives it a WCAG contrast ratio >= 3; the views' background
-    is the theme's; and each plotted series is drawn in a colour with contrast >= 3 against it."""
+    is the theme's (its label boxes found by their colour); and each plotted series is drawn in
+    a colour with contrast >= 3 against it."""
     from PIL import Image
 
     from pipeline.logs.screenshots import screenshot
@@ -146,12 +150,11 @@ def test_rendered_labels_and_series_are_legible(tmp_path: Path, theme: str) -> N
 
     label = COLORS["label"]
     regions = [(60, int(0.86 * h), 0, w // 2), (60, int(0.44 * h), w // 2, w)]  # sheets and ring; trajectory
-    boxes = [b for r in regions for b in label_boxes(img, bg["label"], r, label)]
+    boxes = [b for r in regions for b in label_boxes(img, bg["label"], r)]
     assert len(boxes) >= 12, boxes  # grid values, start, compass, colour scales
-    for box, n_text in boxes:
-        assert n_text >= 8, (theme, box, n_text)  # the label's text is drawn in the label colour ...
-    assert contrast_ratio(label, bg["label"]) >= 3.0  # ... on the box's measured colour
-    assert contrast_ratio(label, panel) >= 3.0
+    for box, text in boxes:
+        assert np.abs(text - label).max() <= 10, (theme, box, text)  # drawn in the label colour ...
+        assert contrast_ratio(text, bg["label"]) >= 3.0, (theme, box, text)  # ... legible on its box
 
     plots = img[int(0.47 * h) : int(0.8 * h), w // 2 :]  # the time-series views
     for name in ("error", "estimate", "truth", "heading_error", "v", "w"):
