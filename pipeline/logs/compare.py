@@ -407,7 +407,8 @@ def _record(path: Path, drive: str, truth: NDArray[np.float64], estimates: Seque
                 static=True)
         rec.log("/world/view", rr.Transform3D(scale=FLIP), static=True)
         rec.log("/world/view/truth/path", rr.LineStrips2D([truth], colors=[TRUTH_COLOR], radii=[-4.0],
-                                                         draw_order=10.0, labels=["truth"]), static=True)
+                                                         draw_order=10.0, labels=["truth"], show_labels=False),
+                static=True)
         rec.log("/world/view/truth/position", rr.Points2D.from_fields(colors=[TRUTH_COLOR], radii=[-7.0],
                                                                       draw_order=30.0), static=True)
         rec.send_columns("/world/view/truth/position", steps, rr.Points2D.columns(positions=truth))
@@ -415,7 +416,7 @@ def _record(path: Path, drive: str, truth: NDArray[np.float64], estimates: Seque
             color, xy = PALETTE[i % len(PALETTE)], np.column_stack((e.x, e.y))
             where = f"/world/view/estimate/{entity(e)}"
             rec.log(f"{where}/path", rr.LineStrips2D([xy], colors=[color], radii=[-1.5], draw_order=20.0,
-                                                    labels=[e.label]), static=True)
+                                                     labels=[e.label], show_labels=False), static=True)
             rec.log(f"{where}/position", rr.Points2D.from_fields(colors=[color], radii=[-6.0], draw_order=31.0 + i,
                                                                 labels=[e.label], show_labels=False), static=True)
             rec.send_columns(f"{where}/position", steps, rr.Points2D.columns(positions=xy))
