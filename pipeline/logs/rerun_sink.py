@@ -31,7 +31,8 @@ built once per process (:func:`layout_file`).
 * ``/activity/scale<k>/view/bump/<p>`` - ``DepthImage`` of sheet ``k``: the bump's support box
   (zero outside it) cut on the torus into at most four pieces ``p`` that lie inside the
   ``N x N`` sheet (:func:`torus_pieces`), each placed by its ``Transform3D`` translation
-  (column, row); a piece a snapshot does not have is cleared (an empty row). ``.../view/sheet``
+  (column, row); a piece has a row at each snapshot that has it and an empty row (cleared) at
+  the first snapshot after that does not. ``.../view/sheet``
   outlines the sheet; ``.../view/colorbar`` the colour scale with its value range. Snapshots
   only (``full``).
 * ``/hd_ring/view/polar`` - the ring's polar curve, radius ``1 + 0.5 * a / max(a)`` at angle
@@ -190,6 +191,8 @@ def torus_pieces(crop: tuple[int, int, np.ndarray], size: int) -> list[tuple[int
     ``col + width <= size``."""
     r0, c0, a = crop
     h, w = a.shape
+    if r0 + h <= size and c0 + w <= size:  # the usual case: inside the sheet as it is
+        return [crop if a.size else None, None, None, None]
     rows = [(r0, slice(0, min(h, size - r0))), (0, slice(size - r0, h))]
     cols = [(c0, slice(0, min(w, size - c0))), (0, slice(size - c0, w))]
     out: list[tuple[int, int, np.ndarray] | None] = []
@@ -341,6 +344,7 @@ class RerunSink:
         self._meta: RunMeta | None = None
         self._path: list[np.ndarray] = []
         self._geo_path: list[np.ndarray] = []
+        self._pieces_shown: dict[tuple[int, int], bool] = {}  # (sheet, piece): drawn at the last snapshot
         self._to_lonlat: Any = None
         self._segments = 0
         self._chunks: list[Chunk] = []
@@ -518,14 +522,21 @@ class RerunSink:
     def _snapshots(self, snaps: tuple[Snapshot, ...]) -> None:
         """The bump windows (cut into the pieces that lie inside the sheet: the sheet is a
         torus), the ring's activity, its polar curve and the heading arrow."""
-        idx = self._idx(np.array([s.step for s in snaps], np.int64))
+        steps = np.array([s.step for s in snaps], np.int64)
+        idx = self._idx(steps)
         for k in range(len(snaps[0].crops)):
             pieces = [torus_pieces(s.crops[k], s.size) for s in snaps]
             for p in range(PIECES):
+                here = np.array([ps[p] is not None for ps in pieces])
+                # a row where the piece is, and where it was at the snapshot before (an empty row: cleared)
+                rows = here | np.concatenate(([self._pieces_shown.get((k, p), False)], here[:-1]))
+                self._pieces_shown[(k, p)] = bool(here[-1])
+                if not rows.any():
+                    continue
                 have = [piece for ps in pieces if (piece := ps[p]) is not None]
-                lengths = [int(ps[p] is not None) for ps in pieces]  # 0: no piece here (cleared)
+                lengths = here[rows].astype(np.int64)  # 0: no piece here (cleared)
                 corners = np.array([[c0, r0, 0.0] for r0, c0, _ in have], np.float32).reshape(-1, 3)
-                self._put(f"/activity/scale{k}/view/bump/{p}", idx,
+                self._put(f"/activity/scale{k}/view/bump/{p}", idx if rows.all() else self._idx(steps[rows]),
                           rc.column(_D["buffer"], rc.blobs([a for _, _, a in have], self.dtype), lengths),
                           rc.column(_D["format"], rc.image_formats([a.shape for _, _, a in have], self.dtype),
                                     lengths),
