@@ -188,15 +188,19 @@ def _write_conf(best: dict[str, Any], command: str, args: argparse.Namespace, ru
     header = [
         "Network parameters tuned on the multiscale tracker's own track error (Optuna TPE).",
         f"Command: {command}",
-        f"Seed {args.seed}, {args.trials} trials ({runtime:.0f} s); objective: the largest mean paper ATE/m over",
+        f"Seed {args.seed}, {args.trials} trials ({runtime:.0f} s); objective: the largest "
+        f"{'worst-drive' if args.worst_drive else 'mean'} paper ATE/m over",
         "simulated drive sets on the embedded Helsinki network and random velocities (bench/tune_floor.py),",
         "none of them Table I data; four 100x100 sheets at 0.25/1/4/16 m, 360-neuron ring, gain compensation;",
         f"update cost at most {args.max_cost:g}x the previous GA-tuned set (this one: {best['relative_cost']:.2f}x)"
         + (f"; step cost at most {args.max_step_cost:g}x network=default (this one: "
            f"{best['step_cost_vs_default']:.2f}x, bench/tune_floor.py step_cost)" if math.isfinite(args.max_step_cost)
-           else "") + ("; each set scored by its worst drive." if args.worst_drive else "."),
+           else "") + ".",
         f"Best objective {best['objective']:.3e} ({errs}).",
     ]
+    if args.start or args.fix:
+        header.append("First trial: " + (f"conf/network/{args.start}.yaml" if args.start else "sampled")
+                      + (f"; not searched: {', '.join(args.fix)}" if args.fix else "") + ".")
     text = network_yaml_text(NetworkParams(**best["sheet"]), NetworkParams(**best["ring"]), header)
     (ROOT / "conf" / "network" / f"{args.conf_name}.yaml").write_text(text)
 

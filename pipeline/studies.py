@@ -7,7 +7,8 @@ on the Berlin drives when the Table I speeds are drawn from ``U(0, r)`` for grow
 :func:`noise_study` — robustness to odometry noise: each noise kind of
 ``report.noise_study`` (speed scale error, white speed noise relative to the speed, heading
 bias, white heading noise) at each of its levels is added to the clean odometry of the run's
-drives; the multiscale tracker, the single-scale tracker and dead reckoning (the canonical
+drives (``report.noise_study.datasets``: data set or drive names, or ``all``); the multiscale
+tracker, the single-scale tracker and dead reckoning (the canonical
 integrator) get the *same* noisy input, and each is scored against the clean ground truth,
 divided by the true distance; ``repeats`` noise draws per drive and level. Writes
 ``noise_study.csv`` (per drive and draw), ``noise_study_summary.csv``
@@ -148,9 +149,29 @@ def check_noise_study(cfg: Config) -> None:
     reps = cfg.report.noise_study.repeats
     if isinstance(reps, bool) or not isinstance(reps, int) or reps < 1:
         raise ConfigError(f"report.noise_study.repeats={reps!r}: must be an integer >= 1")
-    for name in cfg.report.noise_study.datasets:
+    _study_names(cfg)
+
+
+def _study_names(cfg: Config) -> list[str]:
+    """``report.noise_study.datasets`` as a list of data set or drive names; ``[]`` = every drive.
+
+    Raises
+    ------
+    ConfigError
+        If it is neither ``all`` nor a list of non-empty names.
+    """
+    names = cfg.report.noise_study.datasets
+    if isinstance(names, str):
+        if names != "all":
+            raise ConfigError(f"report.noise_study.datasets={names!r}: give `all` or a list of data set or drive "
+                              "names, e.g. [Berlin, kitti/00]")
+        return []
+    if not isinstance(names, list | tuple):
+        raise ConfigError(f"report.noise_study.datasets={names!r}: give `all` or a list of data set or drive names")
+    for name in names:
         if not isinstance(name, str) or not name:
-            raise ConfigError(f"report.noise_study.datasets: {name!r} is not a data set name")
+            raise ConfigError(f"report.noise_study.datasets: {name!r} is not a data set or drive name")
+    return [str(n) for n in names]
 
 
 def _noisy_inputs(cfg: Config, drives: list[Drive]) -> list[tuple[str, float, int, int, np.ndarray, np.ndarray]]:
@@ -198,8 +219,8 @@ def noise_study(cfg: Config, run_dir: Path, network: NetworkConf | None = None) 
         return None
     net = network or network_conf(find_input(cfg, run_dir, PARAMS))
     index, base = read_index(cfg, run_dir)
-    wanted = list(cfg.report.noise_study.datasets)
-    rows_ds = index[index.dataset.isin(wanted)] if wanted else index
+    wanted = _study_names(cfg)
+    rows_ds = index[index.dataset.isin(wanted) | index.drive.isin(wanted)] if wanted else index
     if rows_ds.empty:
         log.warning("noise study: no drive of %s in this run", wanted)
         return None

@@ -199,7 +199,8 @@ TABLE1_PATHS = {"Berlin": 18, "Tokyo": 4, "Brisbane": 7, "NewYork": 7}
 @pytest.mark.skipif(not (SHARED / "csn-paper").is_dir() or not (SHARED / "kitti" / "poses").is_dir(),
                     reason="needs the reference data in ../shared/data (csn-paper, kitti/poses)")
 def test_shipped_parameters_reach_the_error_floor_on_every_table1_row() -> None:
-    """Multiscale mean paper ATE/m <= 0.00025 on every available Table I row, shipped conf/network/tuned.yaml."""
+    """Multiscale paper ATE/m <= 0.00025 on every available Table I drive (and so on every row mean),
+    shipped conf/network/tuned.yaml."""
     from mcan.io import load_kitti_drive, load_paper_drive, paper_city_files
     from mcan.io.paper import path_index
     from mcan.metrics import paper_ate_per_m
@@ -210,16 +211,22 @@ def test_shipped_parameters_reach_the_error_floor_on_every_table1_row() -> None:
     rows = {city: [load_paper_drive(f) for f in paper_city_files(SHARED / "csn-paper", city) if path_index(f) < n]
             for city, n in TABLE1_PATHS.items()}
     rows["kitti"] = [load_kitti_drive(f) for f in sorted((SHARED / "kitti" / "poses").glob("*.txt"))[:11]]
-    means = {}
+    means, per_drive = {}, {}
     for name, drives in rows.items():
         errs = []
         for d in drives:
             tracker.reset(x0=float(d.x[0]), y0=float(d.y[0]), heading0=float(d.heading[0]))
-            errs.append(paper_ate_per_m(d.xy, tracker.run(d.v, d.w).xy, d.distance))
+            est = tracker.run(d.v, d.w)
+            assert est.x.size == d.n_steps + 1 and np.isfinite(est.xy).all()
+            errs.append(paper_ate_per_m(d.xy, est.xy, d.distance))
+            per_drive[d.name] = errs[-1]
         if errs:
             means[name] = float(np.mean(errs))
     assert {"Berlin", "Tokyo", "kitti"} <= set(means)
+    assert len(per_drive) == sum(len(v) for v in rows.values()) and min(per_drive.values()) > 0
     assert all(m <= 2.5e-4 for m in means.values()), means
+    over = {k: round(v, 6) for k, v in per_drive.items() if v > 2.5e-4}
+    assert not over, f"drives above 0.00025 ATE/m: {over}"
 
 
 def _cut(a: np.ndarray, row: int, col: int, win: int) -> np.ndarray:
