@@ -16,13 +16,14 @@ A sequence or city whose files are absent is reported as skipped, not an error. 
 writes ``data/index.csv`` (one row per drive: dataset, drive, file, steps, distance_m,
 source) and ``data/skipped.csv``.
 
-City drives are the dear ones (a car simulated at 20 Hz on the street graph): each is one task
-of :func:`city_drive`, fanned out over the ``compute`` backend (:mod:`pipeline.compute`) as the
-track stage's drives are. Drive ``i`` depends on ``seed`` and ``i`` only (its own random
-streams, :mod:`pipeline.csn.generate`), the street network reaches every worker once
-(:func:`pipeline.compute.shared`), and the run's process writes the files by drive number once
-every drive is made: the files are the same bytes whatever the backend and the worker count, and
-a stop or an error while the drives are made leaves no drive file.
+City drives are simulated (a car driven at 20 Hz along routes planned on the street graph):
+each is one task of :func:`city_drive`, which makes the drive and writes its file, fanned out
+over the ``compute`` backend (:mod:`pipeline.compute`) as the track stage's drives are. Drive
+``i`` depends on ``seed`` and ``i`` only (its own random streams, :mod:`pipeline.csn.generate`)
+and is written to ``drives/<i>.parquet`` whole or not at all; the street network reaches every
+worker once (:func:`pipeline.compute.shared`). The files are the same bytes whatever the backend
+and the worker count; after a stop or an error, the drives finished before it are whole files
+and there is no summary or index.
 """
 
 from __future__ import annotations
@@ -31,9 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
 import pandas as pd
-from numpy.typing import NDArray
 
 from mcan.drive import Drive
 from mcan.errors import MCANError
@@ -58,6 +57,10 @@ class CityContext:
     ----------
     net:
         The street network.
+    out_dir:
+        Absolute folder of the city's drives (``data/<city>``).
+    plot:
+        Return each drive to the run's process too, for the map figure.
     length_m:
         Target length of each drive (m).
     dt:
@@ -71,6 +74,8 @@ class CityContext:
     """
 
     net: Shared[StreetNetwork]
+    out_dir: Path
+    plot: bool
     length_m: float
     dt: float
     seed: int
@@ -78,12 +83,19 @@ class CityContext:
     noise: OdometryNoise | None
 
 
-def city_drive(ctx: CityContext, index: int) -> tuple[Drive, dict[str, NDArray[np.float64]]]:
-    """Make city drive number ``index`` (a task: runs in a worker, prints nothing)."""
-    from pipeline.csn import generate_drive
+def city_drive(ctx: CityContext, index: int) -> dict[str, Any]:
+    """Make city drive number ``index`` and write its file (a task: runs in a worker, prints nothing).
 
-    return generate_drive(ctx.net.get(), index=index, length_m=ctx.length_m, dt=ctx.dt, seed=ctx.seed,
-                          vehicle=ctx.vehicle, noise=ctx.noise)
+    Returns its ``summary.csv`` row (``summary``), its index entry (``drive``, ``steps``,
+    ``distance_m``) and, with ``ctx.plot``, the drive itself (``track``; else ``None``).
+    """
+    from pipeline.csn.generate import generate_drive, write_drive_file
+
+    drive, extra = generate_drive(ctx.net.get(), index=index, length_m=ctx.length_m, dt=ctx.dt, seed=ctx.seed,
+                                  vehicle=ctx.vehicle, noise=ctx.noise)
+    summary = write_drive_file(ctx.out_dir, index, drive, extra)
+    return {"summary": summary, "drive": drive.name, "steps": drive.n_steps, "distance_m": drive.distance,
+            "track": drive if ctx.plot else None}
 
 
 def _task_error(exc: MCANError) -> MCANError:
@@ -94,7 +106,7 @@ def _task_error(exc: MCANError) -> MCANError:
 
 def _city_drives(cfg: Config, run_dir: Path) -> list[dict[str, Any]]:
     from pipeline.csn import OdometryNoise, load_street_network
-    from pipeline.csn.generate import write_drives_folder
+    from pipeline.csn.generate import finish_drives_folder
 
     c = cfg.city
     net = load_street_network(
@@ -103,19 +115,22 @@ def _city_drives(cfg: Config, run_dir: Path) -> list[dict[str, Any]]:
     )
     noise = OdometryNoise(**vars(cfg.data.noise))
     n = cfg.data.n_drives
+    out = (run_dir / "data" / c.name).resolve()
     with shared(cfg.compute, net, n) as net_ref, progress(cfg, n, f"generate {c.name}") as bar:
-        ctx = CityContext(net=net_ref, length_m=cfg.data.length_km * 1000.0, dt=cfg.data.dt, seed=cfg.seed,
-                          vehicle=BicycleParams(**vars(cfg.data.vehicle)), noise=None if noise.is_zero else noise)
+        ctx = CityContext(net=net_ref, out_dir=out, plot=cfg.data.plot_map, length_m=cfg.data.length_km * 1000.0,
+                          dt=cfg.data.dt, seed=cfg.seed, vehicle=BicycleParams(**vars(cfg.data.vehicle)),
+                          noise=None if noise.is_zero else noise)
         try:
-            drives = map_tasks(cfg.compute, city_drive, ctx, list(range(n)), on_done=bar.advance)
+            made = map_tasks(cfg.compute, city_drive, ctx, list(range(n)), on_done=bar.advance)
         except MCANError as exc:
             raise _task_error(exc) from None
-    out = run_dir / "data" / c.name
-    rows = write_drives_folder(net, out, drives, plot=cfg.data.plot_map)
+    finish_drives_folder(net, out, [m["summary"] for m in made],
+                         [m["track"] for m in made] if cfg.data.plot_map else None)
     files = sorted((out / "drives").glob("*.parquet"))
-    if len(files) != len(rows):
-        raise StageError(f"generate: expected {len(rows)} drive files in {out / 'drives'}, found {len(files)}")
-    return [{"dataset": c.name, "file": f, "source": "city"} for f in files]
+    if len(files) != len(made):
+        raise StageError(f"generate: expected {len(made)} drive files in {out / 'drives'}, found {len(files)}")
+    return [{"dataset": c.name, "file": run_dir / "data" / c.name / m["summary"]["file"], "source": "city",
+             "drive": m["drive"], "steps": m["steps"], "distance_m": m["distance_m"]} for m in made]
 
 
 def _save(drive: Drive, dataset: str, run_dir: Path, source: str) -> dict[str, Any]:
@@ -184,9 +199,11 @@ def generate(cfg: Config, run_dir: Path) -> dict[str, Any]:
 
     rows = []
     for e in entries:
-        d = read_drive(e["file"])
-        rows.append({"dataset": e["dataset"], "drive": d.name, "file": str(Path(e["file"]).relative_to(run_dir)),
-                     "steps": d.n_steps, "distance_m": d.distance, "source": e["source"]})
+        if "drive" not in e:  # what the city tasks report of the drive they wrote, the others read back
+            d = read_drive(e["file"])
+            e.update(drive=d.name, steps=d.n_steps, distance_m=d.distance)
+        rows.append({"dataset": e["dataset"], "drive": e["drive"], "file": str(Path(e["file"]).relative_to(run_dir)),
+                     "steps": e["steps"], "distance_m": e["distance_m"], "source": e["source"]})
     index = pd.DataFrame(rows)
     write_csv_atomic(index, run_dir / INDEX)
     skipped_df = pd.DataFrame(skipped, columns=["dataset", "item", "reason"])

@@ -1,5 +1,6 @@
 """The generate stage beyond one process: city drives made by local worker processes are the same
-bytes as in one process, a worker's error is the same one line, and a stop leaves no drive file.
+bytes as in one process, a worker's error is the same one line, and a stop leaves no partly
+written drive file.
 
 (The same drives on a real Ray cluster: ``tests/test_cluster.py``.)
 """
@@ -131,14 +132,15 @@ def test_a_worker_error_on_the_command_line_is_one_line_and_exit_2(tmp_path: Pat
 
 @pytest.mark.slow
 def test_ctrl_c_while_workers_make_the_drives_leaves_no_drive_file(tmp_path: Path) -> None:
-    """SIGINT while two workers are in the middle of two long drives: exit 130, on record, and no
-    drive file, whole or partial, nor the network's temporary copy for the workers."""
+    """SIGINT while two workers are in the middle of two long drives: exit 130, on record, no
+    partly written drive file (a drive finished before the signal is whole), no summary or index,
+    and no temporary copy of the network left."""
     run_dir, tmp = tmp_path / "run", tmp_path / "tmp"
     tmp.mkdir()
     proc = subprocess.Popen([sys.executable, "-m", "pipeline", "stages=[generate]", "compute.n_jobs=2",
-                             "data.n_drives=2", "data.length_km=600", "data.plot_map=false", "progress=false", "tracking=off",
-                             f"hydra.run.dir={run_dir}"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env={**os.environ, "TMPDIR": str(tmp)})
+                             "data.n_drives=2", "data.length_km=600", "data.plot_map=false", "progress=false",
+                             "tracking=off", f"hydra.run.dir={run_dir}"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "TMPDIR": str(tmp)})
     try:
         me = psutil.Process(proc.pid)
         deadline = time.monotonic() + 300
@@ -158,8 +160,11 @@ def test_ctrl_c_while_workers_make_the_drives_leaves_no_drive_file(tmp_path: Pat
             proc.communicate()
     assert proc.returncode == 130 and "Traceback" not in err, err[-3000:]
     assert json.loads((run_dir / "status.json").read_text())["status"] == "interrupted"
-    written = [p for p in (run_dir / "data").rglob("*") if p.is_file()] if (run_dir / "data").exists() else []
-    assert not written, f"files written by an interrupted generate stage: {written}"
+    written = sorted(p for p in (run_dir / "data").rglob("*") if p.is_file()) if (run_dir / "data").exists() else []
+    drives = [p for p in written if p.parent.name == "drives" and p.suffix == ".parquet"]
+    assert written == drives, f"files other than whole drives after the stop: {written}"
+    for path in drives:  # a drive finished before the stop: whole
+        assert read_drive(path).distance >= 600_000, path
     assert not list(tmp.glob("mcan-shared-*")), "the network's temporary copy is left behind"
     _, alive = psutil.wait_procs(busy, timeout=30)
     assert not alive, "workers still running after the run stopped"

@@ -18,10 +18,11 @@ Output folder of :func:`write_city_drives`::
 
 All drives are generated in memory first; files are then written one by one, each via a
 temporary file and a rename, so an error never leaves a half-written or corrupted file and
-earlier outputs stay intact. The pipeline's ``generate`` stage (:mod:`pipeline.generate`) makes
-the drives with :func:`generate_drive` on the ``compute`` backend's workers and writes them with
-:func:`write_drives_folder`; as each drive depends on ``seed`` and its index only, the files are
-the same bytes whatever ran them.
+earlier outputs stay intact. The pipeline's ``generate`` stage (:mod:`pipeline.generate`) instead has
+the ``compute`` backend's workers make and write each drive (:func:`generate_drive`,
+:func:`write_drive_file`), then writes the summary and the map (:func:`finish_drives_folder`);
+as each drive depends on ``seed`` and its index only, the files are the same bytes whatever ran
+them.
 """
 
 from __future__ import annotations
@@ -53,10 +54,12 @@ log = logging.getLogger(__name__)
 __all__ = [
     "SUMMARY_COLUMNS",
     "count_turns",
+    "finish_drives_folder",
     "generate_drive",
     "generate_drives",
     "summarize_drive",
     "write_city_drives",
+    "write_drive_file",
     "write_drives_folder",
 ]
 
@@ -303,31 +306,53 @@ def write_drives_folder(
 ) -> list[dict[str, Any]]:
     """Write drives made by :func:`generate_drive` (drive ``i`` at position ``i``) into ``out_dir``.
 
-    The folder layout is the module docstring's: ``drives/<i>.parquet`` (each file via a
-    temporary file and a rename), ``summary.csv`` and, with ``plot``, ``map.png``.
+    The folder layout is the module docstring's: ``drives/<i>.parquet`` (:func:`write_drive_file`),
+    ``summary.csv`` and, with ``plot``, ``map.png`` (:func:`finish_drives_folder`).
 
     Returns
     -------
     list of dict
         The summary rows (also written to ``summary.csv``).
     """
+    rows = [write_drive_file(out_dir, i, drive, extra) for i, (drive, extra) in enumerate(drives)]
+    finish_drives_folder(net, out_dir, rows, [d for d, _ in drives] if plot else None)
+    return rows
+
+
+def write_drive_file(
+    out_dir: str | os.PathLike[str], index: int, drive: Drive, extra: dict[str, NDArray[np.float64]]
+) -> dict[str, Any]:
+    """Write drive number ``index`` as ``drives/<index>.parquet`` in ``out_dir``; returns its summary row.
+
+    The file appears whole or not at all (a temporary file and a rename); an interrupt while it
+    is written removes the temporary file.
+    """
+    rel = Path("drives") / f"{index:03d}.parquet"
+    path = Path(out_dir) / rel
+    try:
+        write_drive(drive, path, extra)
+    except BaseException:
+        for partial in path.parent.glob(f"{path.name}.tmp*"):
+            partial.unlink(missing_ok=True)
+        raise
+    row = summarize_drive(drive, extra)
+    row["file"] = rel.as_posix()
+    return {key: row[key] for key in SUMMARY_COLUMNS}
+
+
+def finish_drives_folder(
+    net: StreetNetwork, out_dir: str | os.PathLike[str], rows: list[dict[str, Any]],
+    drives: list[Drive] | None = None,
+) -> None:
+    """Write ``summary.csv`` (``rows`` in drive order) and, given the ``drives``, ``map.png``."""
     out = Path(out_dir)
-    rows: list[dict[str, Any]] = []
-    (out / "drives").mkdir(parents=True, exist_ok=True)
-    for i, (drive, extra) in enumerate(drives):
-        rel = Path("drives") / f"{i:03d}.parquet"
-        write_drive(drive, out / rel, extra)
-        row = summarize_drive(drive, extra)
-        row["file"] = rel.as_posix()
-        rows.append({key: row[key] for key in SUMMARY_COLUMNS})
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(SUMMARY_COLUMNS), lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
     write_text_atomic(out / "summary.csv", buf.getvalue())
-    if plot:
+    if drives is not None:
         from pipeline.csn.plot import plot_city_map
 
-        plot_city_map(net, [d for d, _ in drives], out / "map.png")
+        plot_city_map(net, drives, out / "map.png")
     log.info("wrote %d %s drives to %s", len(rows), net.name, out)
-    return rows
