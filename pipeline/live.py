@@ -51,7 +51,6 @@ from typing import Any
 
 import foxglove
 import numpy as np
-from foxglove.websocket import ChannelView, Client, ServerListener
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
@@ -155,16 +154,6 @@ def make_tracker(cfg: Config, model: str | None) -> tuple[str, Any]:
 # ------------------------------------------------------------------------------------------
 # the server
 # ------------------------------------------------------------------------------------------
-class _Subscribed(ServerListener):
-    """Foxglove server listener: set once a client subscribes to any channel."""
-
-    def __init__(self) -> None:
-        self.event = threading.Event()
-
-    def on_subscribe(self, client: Client, channel: ChannelView) -> None:
-        self.event.set()
-
-
 @dataclass
 class _Frame:
     """Where the drive sits: origin (subtracted, m), data time of step 0 (ns), step (ns)."""
@@ -180,9 +169,11 @@ class LiveServer:
 
     def __init__(self, drive: Drive, *, port: int = DEFAULT_PORT, host: str = "127.0.0.1") -> None:
         self.context = foxglove.Context()
-        self.listener = _Subscribed()
-        self.server = foxglove.start_server(name="mcan live", host=host, port=port, context=self.context,
-                                            server_listener=self.listener, message_backlog_size=BACKLOG)
+        try:
+            self.server = foxglove.start_server(name="mcan live", host=host, port=port, context=self.context,
+                                                message_backlog_size=BACKLOG)
+        except RuntimeError as exc:  # FoxgloveError: the port is taken or not ours
+            raise ConfigError(f"--port {port}: cannot serve on {host}:{port} ({exc})") from None
         crs = drive.meta.get("crs")
         self.to_lonlat = _lonlat_transformer(str(crs)) if crs else None
         self.ch: dict[str, foxglove.Channel] = {}
@@ -201,6 +192,11 @@ class LiveServer:
                  encoding: str = MessageEncoding.Protobuf) -> None:
         self.ch[topic] = foxglove.Channel(topic, message_encoding=encoding, schema=schema, metadata=metadata or {},
                                           context=self.context)
+
+    def subscribed(self) -> bool:
+        """Whether a client subscribes to any channel (asked of the channels: no callback from the
+        server's threads, which would need this interpreter while the server stops)."""
+        return any(ch.has_sinks() for ch in self.ch.values())
 
     @property
     def port(self) -> int:
@@ -271,9 +267,9 @@ def _metrics(step: int, est: tuple[float, float, float], truth: tuple[float, flo
             "scale_index": scale_index, "scale_m": float(scales[scale_index]) if moved else 0.0, "v": v, "w": w}
 
 
-def replay(server: LiveServer, tracker: Any, drive: Drive, frame: _Frame, *, speed: float) -> None:
+def replay(server: LiveServer, tracker: Any, drive: Drive, frame: _Frame, *, speed: float) -> float:
     """One pass over ``drive``: each step is tracked and published when its time has come
-    (``step * dt / speed`` after the start, wall time)."""
+    (``step * dt / speed`` after the start, wall time); returns the wall time it took (s)."""
     ox, oy = frame.ox, frame.oy
     tx, ty, th = drive.x - ox, drive.y - oy, drive.heading
     stride = max(1, math.ceil((drive.n_steps + 1) / MAX_PATH_POSES))
@@ -307,25 +303,27 @@ def replay(server: LiveServer, tracker: Any, drive: Drive, frame: _Frame, *, spe
             p = np.array([*path, est]).T
             server.path("/path/estimate", ns, p[0], p[1], p[2])
             last_path = now
+    return time.monotonic() - wall0
 
 
 def _serve(args: argparse.Namespace) -> None:
     cfg, drive = load_source(args.source, args.overrides)
-    model, tracker = make_tracker(cfg, args.model)
-    if hasattr(tracker, "check_input"):
-        tracker.check_input(drive.v, drive.w, what=f"{args.source}, {model} tracker")
     server = LiveServer(drive, port=args.port)
     try:
+        model, tracker = make_tracker(cfg, args.model)
+        if hasattr(tracker, "check_input"):
+            tracker.check_input(drive.v, drive.w, what=f"{args.source}, {model} tracker")
         print(f"serving {drive.name} ({drive.n_steps} steps, {drive.n_steps * drive.dt:.1f} s at {args.speed:g}x, "
               f"model {model}) on ws://127.0.0.1:{server.port}", flush=True)
         if args.wait:
             print("waiting for a client to subscribe", flush=True)
-            while not server.listener.event.wait(0.2):
-                pass
+            while not server.subscribed():
+                time.sleep(0.05)
         frame = _Frame(float(drive.x[0]), float(drive.y[0]), _time_origin_ns(drive), round(drive.dt * 1e9))
         while True:
-            replay(server, tracker, drive, frame, speed=args.speed)
-            print(f"replayed {drive.n_steps} steps", flush=True)
+            took = replay(server, tracker, drive, frame, speed=args.speed)
+            print(f"replayed {drive.n_steps} steps in {took:.2f} s ({drive.n_steps / took:.0f} steps/s; "
+                  f"due: {drive.n_steps * drive.dt / args.speed:.2f} s)", flush=True)
             if not args.loop:
                 break
             frame.t0_ns += (drive.n_steps + 1) * frame.dt_ns  # times keep growing
@@ -351,7 +349,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--model", default=None, help="one of model.trackers (default multi when there)")
     p.add_argument("--loop", action="store_true", help="start again at the end")
     p.add_argument("--wait", action="store_true", help="hold the replay until a client subscribes")
-    return p.parse_args(argv)
+    return p.parse_intermixed_args(argv)  # overrides before or after the options
 
 
 def _on_sigterm(signum: int, frame: Any) -> None:
@@ -369,9 +367,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise SystemExit(143 if isinstance(exc, Terminated) else 130) from None
     except (MCANError, StageError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
-    except OSError as exc:  # the port is taken
-        print(f"error: --port {args.port}: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
 
 

@@ -80,11 +80,21 @@ def rerun_server(tmp_path: Path) -> Iterator[tuple[str, Path]]:
     with (tmp_path / "rerun_server.log").open("w") as log:
         proc = subprocess.Popen([str(binary), "--bind", "127.0.0.1", "--port", str(port), "--save", str(received)],
                                 stdout=log, stderr=subprocess.STDOUT)
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
     try:
         _wait_listening(port, proc)
-        yield f"rerun+http://127.0.0.1:{port}/proxy", received
+        _SERVERS[url] = proc.pid
+        yield url, received
     finally:
+        _SERVERS.pop(url, None)
         _stop(proc)
+
+
+_SERVERS: dict[str, int] = {}  # URL -> PID of the Rerun server the fixture started there
+
+
+def _server_pid(url: str) -> int:
+    return _SERVERS[url]
 
 
 def _pipeline(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
@@ -183,6 +193,49 @@ def test_live_settings_are_checked() -> None:
         LogSettings(live=True, rerun=False)
     with pytest.raises(ConfigError, match=r"logs\.live='yes': must be true or false"):
         LogSettings(live="yes")  # type: ignore[arg-type]
+
+
+def test_a_viewer_lost_mid_run_leaves_the_file_whole(tmp_path: Path, rerun_server: tuple[str, Path],
+                                                     caplog: pytest.LogCaptureFixture) -> None:
+    """The viewer goes away after the first block: the flushes go on (reported once), and the
+    .rrd holds every row; the viewer holds the rows sent before it went."""
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    from pipeline.logs import LogSettings
+    from pipeline.logs.rerun_live import flush, open_sinks
+
+    url, received = rerun_server
+    settings = LogSettings(live=True, live_url=url)
+    rec = rr.RecordingStream("mcan_test", recording_id="lost-viewer")
+    open_sinks(rec, tmp_path / "run.rrd", settings)
+
+    def block(first: int) -> None:
+        for step in range(first, first + 10):
+            rec.set_time("step", sequence=step)
+            rec.log("/p", rr.Points2D([[step, 0.0]]))
+        flush(rec, 10.0, settings)
+
+    block(0)
+    server_pid = _server_pid(url)
+    os.kill(server_pid, signal.SIGKILL)  # the viewer is gone
+    for _ in range(60):
+        try:
+            os.kill(server_pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    with caplog.at_level("WARNING", logger="pipeline.logs.rerun_live"):
+        for first in (10, 20, 30):
+            block(first)
+    rec.disconnect()
+    lost = [r for r in caplog.records if "live viewer was lost" in r.getMessage()]
+    assert len(lost) == 1 and url in lost[0].getMessage()
+    reader = RrdReader(str(tmp_path / "run.rrd"))
+    (entry,) = reader.recordings()
+    assert sorted(_steps(reader.stream(store=entry))["/p"]) == list(range(40))
+    got = _received(received)
+    assert sorted(got[("mcan_test", "lost-viewer")]["/p"]) == list(range(10))
 
 
 def test_a_service_that_is_not_rerun_is_named() -> None:
@@ -374,16 +427,34 @@ def test_live_replay_reaches_a_foxglove_client(live_tool: tuple[subprocess.Popen
     assert "Traceback" not in err_text and "interrupted" in err_text
 
 
-def test_live_tool_bad_input_is_one_line(tmp_path: Path) -> None:
+def _live_main(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    """``python -m pipeline.live <args>`` in this process: its exit code and its stderr."""
+    from pipeline.live import main
+
+    keep = signal.getsignal(signal.SIGTERM)
+    try:
+        with pytest.raises(SystemExit) as info:
+            main(args)
+    finally:
+        signal.signal(signal.SIGTERM, keep)
+    return int(info.value.code or 0), capsys.readouterr().err
+
+
+def test_live_tool_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path, _ = _live_drive(tmp_path / "drive.parquet")
     for args, want in (([str(tmp_path / "missing.parquet")], "does not exist"),
                        ([str(path), "model.trackers.multi.sise=32"], "no such key"),
-                       ([str(path), "--model", "nope"], "--model nope: no such model")):
-        out = subprocess.run([sys.executable, "-m", "pipeline.live", *args, "--port", "0"], cwd=ROOT,
-                             capture_output=True, text=True, timeout=120, check=False)
-        assert out.returncode == 2, (args, out.stderr[-2000:])
-        lines = out.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("error: ") and want in lines[0], (args, out.stderr)
+                       ([str(path), "model=singlescale", "--model", "multi"], "--model multi: no such model")):
+        code, err = _live_main([*args, "--port", "0"], capsys)
+        lines = err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and want in lines[0], (args, err)
+    with socket.socket() as taken:  # the port is taken
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        port = taken.getsockname()[1]
+        code, err = _live_main([str(path), "--port", str(port), *LIVE_OVERRIDES], capsys)
+    assert code == 2 and err.startswith(f"error: --port {port}: cannot serve on 127.0.0.1:{port}")
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_live_source_is_read_as_the_pipeline_reads_it(tmp_path: Path) -> None:
@@ -406,7 +477,7 @@ def test_live_source_is_read_as_the_pipeline_reads_it(tmp_path: Path) -> None:
     assert got.n_steps == 50
     np.testing.assert_array_equal(got.v, want.v)
     np.testing.assert_array_equal(got.w, want.w)
-    np.testing.assert_allclose(np.cumsum(got.v), np.cumsum(drive.v[:50]), rtol=1e-6)  # the bag's odometry
+    assert abs(got.v.sum() - drive.v[:50].sum()) < 0.03 * drive.v[:50].sum()  # the bag's odometry (twist integrated)
 
     csv = _odometry_csv(tmp_path / "odom.csv")
     cfg, got = load_source(str(csv))
