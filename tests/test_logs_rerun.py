@@ -358,7 +358,7 @@ def test_trajectory_is_in_metres_with_a_grid(tracker: Tracker, drive: Drive, tmp
     assert min(len(xs), len(ys)) >= 2 and max(len(xs), len(ys)) <= 12  # about six cells along the longer side
     labels = static_value(reader, "/world/view/grid/values", "Points2D:labels")
     at = np.array(static_value(reader, "/world/view/grid/values", "Points2D:positions"))
-    assert len(labels) == len(xs) + len(ys)
+    assert len(labels) == np.count_nonzero(xs) + np.count_nonzero(ys[1:])  # not the lines through the start
     for text, (x, y) in zip(labels, at, strict=True):  # each value beside its line, outside the grid
         axis, value = text.split(" ")
         if axis == "E":
@@ -373,7 +373,7 @@ def test_grid_spacing() -> None:
     lines, at, labels = grid((-3.0, 1234.0, -40.0, 10.0))  # 1237 m / 6 = 206 m: 500 m cells
     assert np.unique(lines[:, :, 0]).tolist() == [-500.0, 0.0, 500.0, 1000.0, 1500.0]
     assert np.unique(lines[:, :, 1]).tolist() == [-500.0, 0.0, 500.0]
-    assert labels[:2] == ["E -500", "E 0"] and labels[-1] == "N 500" and len(labels) == len(at) == 8
+    assert labels == ["E -500", "E 500", "E 1000", "E 1500", "N 500"] and len(at) == len(labels)
     lines, _, _ = grid((0.0, 1150.0, 0.0, 10.0))  # 192 m: 200 m cells
     assert np.unique(lines[:, :, 0]).tolist() == [0.0, 200.0, 400.0, 600.0, 800.0, 1000.0, 1200.0]
     lines, _, _ = grid((0.0, 0.0, 0.0, 0.0))  # a drive that does not move: 1 m cells

@@ -223,8 +223,9 @@ def grid(extent: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndar
     of the drive (local frame, m), its spacing 1, 2 or 5 times a power of ten metres (about six
     cells across the drive): its lines (``(L, 2, 2)``, m), and where its values are written
     (``(M, 2)``: the east value of each north-south line below its bottom end, the north value
-    of each east-west line left of its left end, outside the grid) with those labels (``E x``,
-    ``N y``: metres from the start)."""
+    of each east-west line but the bottom one left of its left end, outside the grid; not the
+    lines through the start, which its own label marks) with those labels (``E x``, ``N y``:
+    metres from the start)."""
     x0, x1, y0, y1 = extent
     raw = max(x1 - x0, y1 - y0, 6.0) / 6.0
     mag = 10.0 ** math.floor(math.log10(raw))
@@ -232,8 +233,10 @@ def grid(extent: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndar
     gx = np.arange(math.floor(x0 / step), math.ceil(x1 / step) + 1) * step
     gy = np.arange(math.floor(y0 / step), math.ceil(y1 / step) + 1) * step
     lines = [[[x, gy[0]], [x, gy[-1]]] for x in gx] + [[[gx[0], y], [gx[-1], y]] for y in gy]
-    at = [[x, gy[0] - 0.2 * step] for x in gx] + [[gx[0] - 0.35 * step, y] for y in gy]
-    labels = [f"E {x:g}" for x in gx] + [f"N {y:g}" for y in gy]
+    xs = [x for x in gx if x != 0.0]  # the lines through the start (0, 0) are marked by it
+    ys = [y for y in gy[1:] if y != 0.0]  # the bottom line's value follows from the spacing
+    at = [[x, gy[0] - 0.3 * step] for x in xs] + [[gx[0] - 0.5 * step, y] for y in ys]
+    labels = [f"E {x:g}" for x in xs] + [f"N {y:g}" for y in ys]
     return np.array(lines, np.float64), np.array(at, np.float64), labels
 
 
@@ -411,7 +414,7 @@ class RerunSink:
             **{f"/bump/{p}": [rr.DepthImage.from_fields(**shade, draw_order=-5.0)] for p in range(PIECES)},
             "/colorbar": [rr.DepthImage(bar, **shade),
                           rr.Transform3D(translation=[n + 3.0, 0.0, 0.0], scale=[4.0, n / 64.0, 1.0])],
-            "/labels": [rr.Points2D([[n + 9.0, 1.0], [n + 9.0, n - 1.0]], radii=[0.0], labels=["0", f"{hi:.3g}"],
+            "/labels": [rr.Points2D([[n + 13.0, 1.0], [n + 13.0, n - 1.0]], radii=[0.0], labels=["0", f"{hi:.3g}"],
                                     colors=[COLORS["label"]])],
             # the sheet's zero colour: one zero pixel, stretched over the sheet
             "/background": [rr.DepthImage(np.zeros((1, 1), np.float32), **shade, draw_order=-30.0),
