@@ -293,14 +293,18 @@ def phase_breakdown(name: str, d, repeats: int = 5) -> dict[str, float]:
 
 
 def speed_of_parameter_sets(d) -> dict[str, object]:
-    """``shipped_over_default_speed`` (side by side, one process) and a phase breakdown per set."""
+    """``shipped_over_default_speed`` (side by side, one process) and a phase breakdown of the
+    shipped set, ``network=default`` and the other presets."""
     shipped = shipped_network()
     res: dict[str, object] = {"shipped_network": shipped}
     side = side_by_side_speed(d, (shipped, "default"))
     res["shipped_over_default_speed"] = side["ratio"]
     res["shipped_steps_per_s_cpu"] = side[f"{shipped}_steps_per_s"]
     res["default_steps_per_s_cpu"] = side["default_steps_per_s"]
-    res["phases_us_per_step"] = {name: phase_breakdown(name, d) for name in dict.fromkeys((shipped, "default"))}
+    # every preset of the paper's dynamics (the authors' set needs model.dynamics=reference)
+    others = sorted(f.stem for f in (ROOT / "conf" / "network").glob("*.yaml") if f.stem != "authors")
+    names = dict.fromkeys((shipped, "default", *others))
+    res["phases_us_per_step"] = {name: phase_breakdown(name, d) for name in names}
     return res
 
 
