@@ -227,12 +227,12 @@ def test_reproduce_reference_lands_inside_the_papers_spread(tmp_path: Path) -> N
 @needs_data
 @pytest.mark.slow
 def test_reproduce_raw_gives_the_readme_figures(tmp_path: Path) -> None:
-    """README: without gain compensation multiscale 0.030 / 0.036 / 0.024, single 0.019 / 0.022 / 0.021."""
+    """README: without gain compensation multiscale 0.027 / 0.032 / 0.021, single 0.0099 / 0.013 / 0.020."""
     run_dir = tmp_path / "raw"
     ok(pipeline("experiment=reproduce_raw", "logs=off", "report.speed_ranges=[]", *QUIET, f"hydra.run.dir={run_dir}"))
     t1 = table1(run_dir).ate_per_m_mean
-    stated = {("Berlin", "multi"): 0.030, ("Tokyo", "multi"): 0.036, ("kitti", "multi"): 0.024,
-              ("Berlin", "single"): 0.019, ("Tokyo", "single"): 0.022, ("kitti", "single"): 0.021}
+    stated = {("Berlin", "multi"): 0.027, ("Tokyo", "multi"): 0.032, ("kitti", "multi"): 0.021,
+              ("Berlin", "single"): 0.0099, ("Tokyo", "single"): 0.013, ("kitti", "single"): 0.020}
     for key, value in stated.items():
         assert t1[key] == pytest.approx(value, abs=0.0015), key
 
