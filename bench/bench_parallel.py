@@ -1,6 +1,14 @@
-"""Parallel benchmark: the track stage on every core and on Ray, and the per-drive costs.
+"""Parallel benchmark: the generate and track stages on every core and on Ray, and the per-drive costs.
 
-Measures, on the reproduce drive set (``experiment=reproduce``: the paper's drives and KITTI):
+Measures, on a city drive set (:data:`GENERATE`: 96 drives of 10 km on the embedded Helsinki map):
+
+* ``generate_parallel_speedup``: wall time of the generate stage with ``compute.n_jobs=1`` over
+  the wall time with ``compute=local`` on every core (target >= 1.6 on 2 cores), the same drive
+  set, best of ``--repeat`` each, taken in turns after a warm-up run of each; the drive files of
+  the two must be the same bytes (``generate_same_bytes``). The stage's time includes what stays
+  in the run's process: loading the street network, and writing the summary and the index.
+
+and on the reproduce drive set (``experiment=reproduce``: the paper's drives and KITTI):
 
 * ``track_parallel_speedup``: wall time of the track stage with ``compute.n_jobs=1`` over the
   wall time with ``compute=local`` on every core (target >= 1.7 on 2 cores), best of
@@ -9,8 +17,7 @@ Measures, on the reproduce drive set (``experiment=reproduce``: the paper's driv
   started here (2 CPUs, 127.0.0.1), and ``ray_track_overhead_per_task_ms``: what the same track
   stage on that cluster costs per (model, drive) task beyond the local run on every core;
 * the per-drive costs ``docs/scale.md`` builds on: tracking seconds per 1,000 steps, drive,
-  estimate and run-log bytes per 1,000 steps, city-drive generation seconds per km, and the
-  same estimates written as one partitioned Parquet dataset instead of one file per drive.
+  estimate and run-log bytes per 1,000 steps, city-drive generation seconds per km.
 
 The machine's load average is recorded beside the figures: on a shared machine the other
 processes take cores from the workers. Writes ``outputs/bench/parallel.json`` and merges its
@@ -18,7 +25,9 @@ figures into ``outputs/bench/bench.json`` (other keys are kept).
 
 Usage::
 
-    python bench/bench_parallel.py [--repeat 3] [--no-ray]
+    python bench/bench_parallel.py [--repeat 3] [--no-ray] [--generate-only]
+
+``--generate-only`` measures the generate stage alone and merges its figures into the JSON files.
 """
 
 from __future__ import annotations
@@ -44,6 +53,15 @@ from pipeline.schema import ComputeConf, register
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "outputs" / "bench"
 REPRODUCE = ["experiment=reproduce", "progress=false", "report.speed_ranges=[]", "report.figures=false"]
+#: The city drive set of the generate measurement: 96 drives of 10 km (the scale study's length),
+#: about 7 CPU s of drives against the 1 CPU s of the map's load that stays in the run's process.
+GEN_DRIVES, GEN_KM = 96, 10
+GENERATE = ["stages=[generate]", f"data.n_drives={GEN_DRIVES}", f"data.length_km={GEN_KM}", "data.plot_map=false",
+            "progress=false"]
+GENERATE_KEYS = ["generate_serial_s", "generate_parallel_s", "generate_parallel_workers", "generate_parallel_speedup",
+                 "generate_same_bytes", "generate_serial_cpu_s", "generate_parallel_cpu_s",
+                 "generate_serial_cores_busy", "generate_parallel_cores_busy", "generate_parallel_load_avg",
+                 "generate_ray_s", "generate_ray_same_bytes"]
 
 
 def cfg_of(*overrides: str) -> Any:
@@ -81,8 +99,66 @@ def best_tracks(data_run: Path, work: Path, repeat: int) -> dict[str, tuple[floa
     return {name: min(r, key=lambda x: x[0]) for name, r in runs.items()}
 
 
-def per_drive_costs(data_run: Path, tracked: Path, index: pd.DataFrame, work: Path) -> dict[str, Any]:
-    """Tracking time, file sizes per 1,000 steps, and per-drive files against one Parquet dataset."""
+def _tree_cpu_s() -> float:
+    """CPU seconds of this process and of its live child processes (the reused local workers)."""
+    import psutil
+
+    total = 0.0
+    for proc in [psutil.Process(), *psutil.Process().children(recursive=True)]:
+        try:
+            t = proc.cpu_times()
+        except psutil.NoSuchProcess:
+            continue
+        total += t.user + t.system
+    return total
+
+
+def _data_bytes(run_dir: Path) -> dict[str, bytes]:
+    return {p.relative_to(run_dir).as_posix(): p.read_bytes() for p in sorted((run_dir / "data").rglob("*"))
+            if p.is_file()}
+
+
+def generate_once(out: Path, *compute: str) -> tuple[float, float, dict[str, bytes]]:
+    """Wall time of the generate stage on :data:`GENERATE`, the CPU seconds of the run (this
+    process and its workers), and the bytes of the files it wrote."""
+    if out.exists():
+        shutil.rmtree(out)
+    c = _tree_cpu_s()
+    res = run(cfg_of(*GENERATE, *compute), out)
+    cpu = _tree_cpu_s() - c
+    drives = res["generate"]["drives"]
+    assert len(drives) == GEN_DRIVES and (drives.distance_m >= GEN_KM * 1000).all(), drives  # real drives
+    return float(res["timings"]["generate"]), cpu, _data_bytes(out)
+
+
+def generate_speedup(work: Path, repeat: int) -> dict[str, Any]:
+    """The generate stage in one process and on every core: best of ``repeat`` each, in turns,
+    after a warm-up run of each (the workers started, the simulator's compiled code loaded)."""
+    settings = {"serial": "compute.n_jobs=1", "parallel": "compute=local"}
+    load = os.getloadavg()
+    for name, compute in settings.items():
+        generate_once(work / f"gen_warm_{name}", compute)
+    runs: dict[str, list[tuple[float, float, dict[str, bytes]]]] = {name: [] for name in settings}
+    for _ in range(repeat):
+        for name, compute in settings.items():
+            runs[name].append(generate_once(work / f"gen_{name}", compute))
+    (s_wall, s_cpu, s_bytes), (p_wall, p_cpu, p_bytes) = (min(runs[n], key=lambda r: r[0]) for n in settings)
+    return {
+        "generate_serial_s": s_wall, "generate_parallel_s": p_wall,
+        "generate_parallel_workers": n_workers(ComputeConf(), GEN_DRIVES), "generate_parallel_speedup": s_wall / p_wall,
+        "generate_parallel_target": ">= 1.6 on 2 cores", "generate_drive_set": " ".join(GENERATE[1:3]),
+        "generate_same_bytes": bool(s_bytes == p_bytes and len(s_bytes) == GEN_DRIVES + 3),  # + the 3 tables
+        "generate_serial_cpu_s": s_cpu, "generate_parallel_cpu_s": p_cpu,
+        # CPU over wall time of each run: the cores it had on average (1.0 / 2.0: one / both, all the
+        # time); below that, the machine's other processes had them
+        "generate_serial_cores_busy": s_cpu / s_wall, "generate_parallel_cores_busy": p_cpu / p_wall,
+        "generate_parallel_load_avg": [*load, *os.getloadavg()],
+        "_generate_bytes": s_bytes,
+    }
+
+
+def per_drive_costs(data_run: Path, tracked: Path, index: pd.DataFrame) -> dict[str, Any]:
+    """Tracking time and file sizes per 1,000 steps."""
     ok = index[index.status == "ok"]
     k_steps = ok.steps.sum() / 1000
     drives = pd.read_csv(data_run / "data" / "index.csv")
@@ -102,20 +178,7 @@ def per_drive_costs(data_run: Path, tracked: Path, index: pd.DataFrame, work: Pa
         if n:
             res["log_light_bytes_per_1k_steps"] = {
                 kind: _tree_bytes(logs, f"*.{kind}") / (n / 1000) for kind in ("mcap", "rrd")}
-    # the same estimates as one Parquet dataset partitioned by model and data set
-    frames = []
-    for r in ok.itertuples():
-        f = pd.read_parquet(tracked / r.estimates)
-        frames.append(f.assign(model=r.model, dataset=r.dataset, drive=r.drive))
-    table = pd.concat(frames, ignore_index=True)
-    ds = work / "estimates_dataset"
-    t = time.perf_counter()
-    table.to_parquet(ds, partition_cols=["model", "dataset"], index=False)
-    res["parquet_dataset"] = {
-        "write_s": time.perf_counter() - t, "bytes": _tree_bytes(ds, "*.parquet"),
-        "files": sum(1 for _ in ds.rglob("*.parquet")),
-        "per_drive_files": len(ok), "per_drive_bytes": _tree_bytes(tracked / "estimates", "*.parquet"),
-    }
+    res["estimate_files"] = len(ok)
     return res
 
 
@@ -124,20 +187,28 @@ def _cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def city_generation(work: Path) -> dict[str, Any]:
-    """Seconds per simulated km of city drives (embedded Helsinki map, its load included), after a
-    short warm-up drive (the simulator's compiled code loaded)."""
-    run(cfg_of("data.n_drives=1", "data.length_km=0.5", "data.plot_map=false", "stages=[generate]",
-               "progress=false"), work / "city_warm")
+def city_generation(work: Path, n: int = 4, length_km: float = 10.0) -> dict[str, Any]:
+    """What a city drive costs apart from the street network, which a run loads once: ``n`` drives
+    of ``length_km`` on the embedded Helsinki map made and written (route, car, file) in this
+    process after a warm-up drive (compiled code loaded, the graph's tables built); and the
+    network's load, timed on its own."""
+    from pipeline.csn import load_street_network
+    from pipeline.csn.generate import generate_drive, write_drive_file
+
+    c = _cpu_s()
+    net = load_street_network("helsinki")
+    load_cpu = _cpu_s() - c
+    generate_drive(net, index=n, length_m=1000.0)
     t, c = time.perf_counter(), _cpu_s()
-    res = run(cfg_of("data.n_drives=3", "data.length_km=5", "data.plot_map=false", "stages=[generate]",
-                     "progress=false"), work / "city")
+    km, steps = 0.0, 0
+    for i in range(n):
+        drive, extra = generate_drive(net, index=i, length_m=length_km * 1000.0)
+        write_drive_file(work / "city", i, drive, extra)
+        km, steps = km + drive.distance / 1000, steps + drive.n_steps
     wall, cpu = time.perf_counter() - t, _cpu_s() - c
-    km = float(res["generate"]["drives"].distance_m.sum() / 1000)
-    steps = int(res["generate"]["drives"].steps.sum())
     return {"city_generate_s_per_km": wall / km, "city_generate_cpu_s_per_km": cpu / km, "city_km": km,
-            "city_steps": steps,
-            "city_drive_bytes_per_1k_steps": _tree_bytes(work / "city" / "data", "*.parquet") / (steps / 1000)}
+            "city_steps": steps, "city_map_load_cpu_s": load_cpu,
+            "city_drive_bytes_per_1k_steps": _tree_bytes(work / "city", "*.parquet") / (steps / 1000)}
 
 
 def full_logs(data_run: Path, work: Path) -> dict[str, float]:
@@ -150,7 +221,8 @@ def full_logs(data_run: Path, work: Path) -> dict[str, float]:
     return {kind: _tree_bytes(out / "logs", f"*.{kind}") / (n / 1000) for kind in ("mcap", "rrd")}
 
 
-def ray_overheads(data_run: Path, work: Path, local_s: float, n_tasks: int) -> dict[str, Any]:
+def ray_overheads(data_run: Path, work: Path, local_s: float, n_tasks: int,
+                  generated: dict[str, bytes] | None = None) -> dict[str, Any]:
     with local_ray_cluster(num_cpus=2, cwd=ROOT) as address:
         try:
             ray = ComputeConf(backend="ray", address=address)
@@ -166,21 +238,30 @@ def ray_overheads(data_run: Path, work: Path, local_s: float, n_tasks: int) -> d
             per_task_local = (time.perf_counter() - t) / n
             track_once(data_run, work / "ray_warm", "compute=ray", f"compute.address={address}")
             ray_s, _ = track_once(data_run, work / "ray", "compute=ray", f"compute.address={address}")
+            gen: dict[str, Any] = {}
+            if generated is not None:  # the generate drive set on the cluster: its time, and the same bytes
+                gen_s, _, gen_bytes = generate_once(work / "gen_ray", "compute=ray", f"compute.address={address}")
+                gen = {"generate_ray_s": gen_s, "generate_ray_same_bytes": gen_bytes == generated}
         finally:
             ray_disconnect()
     return {"ray_overhead_per_task_ms": per_task * 1000, "local_overhead_per_task_ms": per_task_local * 1000,
-            "track_ray_s": ray_s, "ray_track_overhead_per_task_ms": (ray_s - local_s) / n_tasks * 1000}
+            "track_ray_s": ray_s, "ray_track_overhead_per_task_ms": (ray_s - local_s) / n_tasks * 1000, **gen}
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3, help="track runs per setting (best is kept)")
     ap.add_argument("--no-ray", action="store_true", help="skip the Ray cluster measurements")
+    ap.add_argument("--generate-only", action="store_true", help="measure the generate stage only")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
+    if args.generate_only:
+        return generate_only(args)
     work = Path(tempfile.mkdtemp(prefix="bench_parallel_"))
     load_before = os.getloadavg()
     try:
+        gen = generate_speedup(work, args.repeat)
+        gen_bytes = gen.pop("_generate_bytes")
         data_run = work / "data_run"
         run(cfg_of(*REPRODUCE, "stages=[generate]"), data_run)
         n_cores = n_workers(ComputeConf(), 1 << 30)
@@ -197,11 +278,12 @@ def main() -> int:
         # the speedup had each run had the cores to itself: wall times divided by their contention
         res["track_parallel_speedup_contention_adjusted"] = (
             (serial_s / res["task_wall_over_cpu_serial"]) / (par_s / res["task_wall_over_cpu_parallel"]))
-        res["per_drive"] = per_drive_costs(data_run, work / "parallel", index, work)
+        res["per_drive"] = per_drive_costs(data_run, work / "parallel", index)
         res["per_drive"].update(city_generation(work))
         res["per_drive"]["log_full_bytes_per_1k_steps"] = full_logs(data_run, work)
+        res.update(gen)
         if not args.no_ray:
-            res.update(ray_overheads(data_run, work, par_s, len(index)))
+            res.update(ray_overheads(data_run, work, par_s, len(index), gen_bytes))
         res["load_avg_1_5_15_before"] = list(load_before)
         res["load_avg_1_5_15_after"] = list(os.getloadavg())
         res["cpu_count"] = os.cpu_count()
@@ -215,9 +297,10 @@ def main() -> int:
     keys = ["track_serial_s", "track_parallel_s", "track_parallel_workers", "track_parallel_speedup",
             "task_wall_over_cpu_serial", "task_wall_over_cpu_parallel", "track_parallel_speedup_contention_adjusted",
             "ray_overhead_per_task_ms", "local_overhead_per_task_ms", "track_ray_s", "ray_track_overhead_per_task_ms"]
-    bench.update({k: res[k] for k in keys if k in res})
+    bench.update({k: res[k] for k in keys + GENERATE_KEYS if k in res})
     bench["track_parallel_load_avg"] = res["load_avg_1_5_15_before"]
     bench_path.write_text(json.dumps(bench, indent=2))
+    print(_generate_line(res))
     print(f"track stage, reproduce set ({res['per_drive']['n_tasks']} tasks): 1 process {serial_s:.1f} s, "
           f"{n_cores} workers {par_s:.1f} s -> speedup {res['track_parallel_speedup']:.2f} (target >= 1.7 on 2 cores)")
     print(f"load average before: {', '.join(f'{x:.1f}' for x in load_before)} on {os.cpu_count()} cores; "
@@ -230,6 +313,40 @@ def main() -> int:
               f"{res['ray_track_overhead_per_task_ms']:.0f} ms per task beyond the local run")
     print(json.dumps(res["per_drive"], indent=2))
     print(f"wrote {args.out / 'parallel.json'} and merged into {bench_path}")
+    return 0
+
+
+def _generate_line(res: dict[str, Any]) -> str:
+    load = res["generate_parallel_load_avg"]
+    return (f"generate stage, {res['generate_drive_set']}: 1 process {res['generate_serial_s']:.1f} s, "
+            f"{res['generate_parallel_workers']} workers {res['generate_parallel_s']:.1f} s -> speedup "
+            f"{res['generate_parallel_speedup']:.2f} (target >= 1.6 on 2 cores), same bytes: "
+            f"{res['generate_same_bytes']}; cores busy on average: {res['generate_serial_cores_busy']:.2f} and "
+            f"{res['generate_parallel_cores_busy']:.2f}; "
+            f"load average {load[0]:.1f} before, {load[3]:.1f} after, on {os.cpu_count()} cores")
+
+
+def generate_only(args: argparse.Namespace) -> int:
+    """The generate measurement alone, merged into ``parallel.json`` and ``bench.json``."""
+    work = Path(tempfile.mkdtemp(prefix="bench_parallel_"))
+    try:
+        res = generate_speedup(work, args.repeat)
+        res.pop("_generate_bytes")
+        city = city_generation(work)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name, keys in (("parallel.json", list(res)), ("bench.json", GENERATE_KEYS)):
+        path = args.out / name
+        merged = json.loads(path.read_text()) if path.is_file() else {}
+        merged.update({k: res[k] for k in keys if k in res})
+        if name == "parallel.json":
+            merged.setdefault("per_drive", {}).update(city)
+        merged["generate_command"] = " ".join(["python", "bench/bench_parallel.py", *sys.argv[1:]])
+        path.write_text(json.dumps(merged, indent=2) + "\n")
+    print(_generate_line(res))
+    print(json.dumps(city, indent=2))
+    print(f"merged into {args.out / 'parallel.json'} and {args.out / 'bench.json'}")
     return 0
 
 
