@@ -2,7 +2,7 @@
 
 ``make bench`` runs ``bench_core.py`` (tracker), ``bench_csn.py`` (simulator),
 ``bench_logging.py`` (MCAP/Rerun), ``bench_ga.py`` (genetic algorithm) and ``bench_parallel.py``
-(track stage on every core and on Ray), then this script.
+(generate and track stages on every core and on Ray), then this script.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ def _load(name: str) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
-def _load_avg(bench: dict) -> str:
-    load = bench.get("track_parallel_load_avg")
+def _load_avg(bench: dict, key: str = "track_parallel_load_avg") -> str:
+    load = bench.get(key)
     return "?" if not load else f"{load[0]:.1f}"
 
 
@@ -40,7 +40,9 @@ def main() -> int:
         bench["logging_total_full_mb"] = logs.get("total_full_mb")
     for key in ("track_serial_s", "track_parallel_s", "track_parallel_workers", "track_parallel_speedup",
                 "ray_overhead_per_task_ms", "local_overhead_per_task_ms", "track_ray_s",
-                "ray_track_overhead_per_task_ms"):
+                "ray_track_overhead_per_task_ms", "generate_serial_s", "generate_parallel_s",
+                "generate_parallel_workers", "generate_parallel_speedup", "generate_same_bytes",
+                "generate_parallel_load_avg", "generate_ray_s", "generate_ray_same_bytes"):
         if key in par:
             bench[key] = par[key]
     if par:
@@ -60,6 +62,8 @@ def main() -> int:
         ("run logs, KITTI 00 full, MB", bench.get("logging_total_full_mb"), "target < 100"),
         ("track stage speedup, every core / 1 process", bench.get("track_parallel_speedup"),
          f"target >= 1.7 on 2 cores (load {_load_avg(bench)})"),
+        ("generate stage speedup, every core / 1 process", bench.get("generate_parallel_speedup"),
+         f"target >= 1.6 on 2 cores (load {_load_avg(bench, 'generate_parallel_load_avg')})"),
         ("Ray overhead per empty task (ms)", bench.get("ray_overhead_per_task_ms"), ""),
     ]
     for label, val, note in rows:
