@@ -123,6 +123,16 @@ def _received(path: Path) -> dict[tuple[str, str], dict[str, list[int]]]:
         return {(e.application_id, e.recording_id): _steps(reader.stream(store=e)) for e in reader.recordings()}
 
 
+def _received_rows(path: Path, key: tuple[str, str]) -> list[int]:
+    """The ``/p`` steps the server has saved so far for recording ``key`` (none while unreadable)."""
+    if not path.is_file():
+        return []
+    try:
+        return _received(path).get(key, {}).get("/p", [])
+    except (OSError, ValueError, RuntimeError):  # a file still being written
+        return []
+
+
 def _file_steps(path: Path) -> tuple[str, dict[str, list[int]]]:
     """A run's own ``.rrd``: its recording id and the ``step`` values of each entity."""
     from rerun.chunk import RrdReader
@@ -147,8 +157,16 @@ def test_live_run_reaches_the_viewer(tmp_path: Path, rerun_server: tuple[str, Pa
                     f"logs.live_url={url}", f"hydra.run.dir={run_dir}")
     assert out.returncode == 0, out.stderr[-3000:]
     assert "live viewer was lost" not in out.stderr
-    got = _received(received)
     n_steps = N_ROWS - 1
+
+    def whole(got: dict[tuple[str, str], dict[str, list[int]]]) -> bool:
+        return len(got) == 2 and all(len(e.get("/world/view/position", [])) == n_steps + 1 for e in got.values())
+
+    end = time.monotonic() + 30.0  # the server writes what it received as it goes: wait for the last of it
+    got = _received(received)
+    while not whole(got) and time.monotonic() < end:
+        time.sleep(0.2)
+        got = _received(received)
     apps = sorted(app for app, _ in got)
     assert apps == ["mcan_multi", "mcan_single"], got.keys()  # one recording per model and drive
     for (app, rid), ents in got.items():
@@ -217,6 +235,9 @@ def test_a_viewer_lost_mid_run_leaves_the_file_whole(tmp_path: Path, rerun_serve
         flush(rec, 10.0, settings)
 
     block(0)
+    end = time.monotonic() + 20.0  # the server has the first block on disk before it goes
+    while time.monotonic() < end and len(_received_rows(received, ("mcan_test", "lost-viewer"))) < 10:
+        time.sleep(0.1)
     server_pid = _server_pid(url)
     os.kill(server_pid, signal.SIGKILL)  # the viewer is gone
     for _ in range(60):
