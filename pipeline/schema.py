@@ -223,7 +223,7 @@ class LogsConf:
 
     level: str = "full"  # full, light (poses and velocities only) or off
     snapshot_every: int = 10
-    viewer_every: int = 50  # steps between two records of the MCAP's viewer topics (images, tf, map fixes)
+    viewer_every: int = 50  # steps between two MCAP records of metrics, images, ring (/tf, map fixes: every step)
     mcap: bool = True
     rerun: bool = True
     compression: str = "lz4"  # MCAP chunk compression: lz4 (fastest), zstd (smallest) or none

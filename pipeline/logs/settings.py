@@ -82,9 +82,10 @@ class LogSettings:
     snapshot_every:
         Steps between two activity snapshots (every snapshot is in both files, exactly).
     viewer_every:
-        Steps between two records of the MCAP's viewer topics (frame transforms, map fixes,
-        plotted metrics, activity images, ring drawing); every per-step record and every
-        snapshot is in the MCAP's block topics regardless.
+        Steps between two records of the MCAP's plotted metrics, activity images and ring
+        drawing, and between two poses of its drawn paths; the frame transforms and map fixes
+        are at every step, and every per-step record and every snapshot is in the MCAP's
+        block topics regardless.
     mcap, rerun:
         Write ``run.mcap`` / ``run.rrd``.
     compression:
