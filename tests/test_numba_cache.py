@@ -1,0 +1,78 @@
+"""numba's on-disk cache follows the package's sources: an edit of a module that a compiled function
+calls (``network.py`` under the tracker's loop in ``tracker.py``) is compiled afresh, not served stale."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TRACK = """
+import os, numpy as np
+from mcan.tracker import Tracker, TrackerConfig
+tr = Tracker(TrackerConfig(scales=(1.0,), size=32, compensate_gain=False, settle_iterations=20, max_turn=0.05))
+res = tr.run(np.full(5, 0.8), np.zeros(5))
+print(os.environ["NUMBA_CACHE_DIR"], repr(float(res.x[-1])))
+"""
+
+# a changed decoding in network.py: the decoded position scaled by 1.5 (cancels nowhere)
+EDIT = """
+
+_unscaled_decode = _decode_axis_window
+
+
+@numba.njit(cache=True)
+def _decode_axis_window(x, bbox, axis):  # type: ignore[no-redef]
+    return 1.5 * _unscaled_decode(x, bbox, axis)
+"""
+
+
+def _copy_package(tmp: Path) -> Path:
+    shutil.copytree(ROOT / "mcan", tmp / "mcan", ignore=shutil.ignore_patterns("__pycache__"))
+    return tmp / "mcan"
+
+
+def _run(tmp: Path, code: str) -> list[str]:
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["PYTHONPATH"] = str(tmp)
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout.split()
+
+
+def test_the_cache_folder_is_named_by_the_sources_and_old_ones_are_removed(tmp_path: Path) -> None:
+    pkg = _copy_package(tmp_path)
+    code = "import mcan, os; print(os.environ['NUMBA_CACHE_DIR'])"
+    (first,) = _run(tmp_path, code)
+    Path(first).mkdir(parents=True)
+    assert Path(first).parent == pkg / "__pycache__" and Path(first).name.startswith("numba-")
+    assert _run(tmp_path, code) == [first]  # the same sources: the same folder
+    with (pkg / "io" / "kitti.py").open("a") as fh:  # any module of the package counts
+        fh.write("\n# edited\n")
+    (second,) = _run(tmp_path, code)
+    assert second != first and Path(second).parent == pkg / "__pycache__"
+    assert not Path(first).exists()  # the stale folder is gone
+    env_dir = tmp_path / "elsewhere"
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PYTHONPATH": str(tmp_path), "NUMBA_CACHE_DIR": str(env_dir)})
+    assert Path(out.stdout.strip()).parent == env_dir  # a NUMBA_CACHE_DIR the user set is the base
+
+
+@pytest.mark.slow
+def test_an_edit_of_a_called_module_is_compiled_afresh(tmp_path: Path) -> None:
+    pkg = _copy_package(tmp_path)
+    cache1, x1 = _run(tmp_path, TRACK)
+    assert list(Path(cache1).rglob("*tracker._run_steps*.nbi"))  # the loop was cached
+    assert _run(tmp_path, TRACK) == [cache1, x1]  # and is served from the cache
+    with (pkg / "network.py").open("a") as fh:
+        fh.write(EDIT)
+    cache2, x2 = _run(tmp_path, TRACK)
+    assert cache2 != cache1
+    # the new decoding ran everywhere (a stale cached loop beside the new decoding gave -5.13 for 5.13)
+    assert float(x2) == pytest.approx(1.5 * float(x1), rel=1e-9)
