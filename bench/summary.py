@@ -1,8 +1,9 @@
 """Merge the benchmark outputs into ``outputs/bench/bench.json`` and print one summary table.
 
 ``make bench`` runs ``bench_core.py`` (tracker), ``bench_csn.py`` (simulator),
-``bench_logging.py`` (MCAP/Rerun), ``bench_ga.py`` (genetic algorithm) and ``bench_parallel.py``
-(generate and track stages on every core and on Ray), then this script.
+``bench_logging.py`` (MCAP/Rerun), ``bench_pb.py`` (the MCAP encoders against protobuf),
+``bench_ga.py`` (genetic algorithm) and ``bench_parallel.py`` (generate and track stages on every
+core and on Ray), then this script.
 """
 
 from __future__ import annotations
