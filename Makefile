@@ -47,7 +47,7 @@ tune: $(STAMP)  ## genetic-algorithm tuning of the ring and the sheets
 	$(PY) -m pipeline experiment=tune $(ARGS)
 
 ui: $(STAMP)  ## MLflow UI of the tracking store on 127.0.0.1:5000; prints the URL of its runs table (ARGS='--port 5001 tracking.uri=...')
-	$(PY) -m pipeline.mlflow_store ui $(ARGS)
+	$(PY) -m pipeline.records.mlflow_store ui $(ARGS)
 
 screenshots: $(STAMP)  ## render a demo recording in Rerun's web viewer (headless Chromium) -> docs/rerun_layout.png, docs/rerun_layout_light.png
 	$(PY) -m pipeline.logs.screenshots --docs $(ARGS)

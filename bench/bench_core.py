@@ -142,7 +142,7 @@ def shipped_network() -> str:
 
 def network_tracker(name: str, d) -> Tracker:
     """Multiscale tracker (paper architecture) with the parameters of conf/network/<name>.yaml."""
-    from pipeline.files import load_network_yaml
+    from pipeline.config.networks import load_network_yaml
 
     sheet, ring = load_network_yaml(ROOT / "conf" / "network" / f"{name}.yaml")
     return Tracker(TrackerConfig.multiscale(sheet=sheet, ring=ring), x0=d.x[0], y0=d.y[0], heading0=d.heading[0])

@@ -40,9 +40,9 @@ from mcan.io import load_kitti_drive, load_paper_drive, paper_city_files
 from mcan.metrics import paper_ate_per_m
 from mcan.params import NetworkParams
 from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET, Tracker, TrackerConfig
+from pipeline.config.schema import Config, register, to_object
 from pipeline.run import CONF_DIR
-from pipeline.schema import Config, register, to_object
-from pipeline.tune import load_network_yaml, run_tune
+from pipeline.stages.tune import load_network_yaml, run_tune
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_ROOT = ROOT.parent / "shared" / "data" / "csn-paper"

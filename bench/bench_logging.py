@@ -4,7 +4,7 @@ Usage: ``python bench/bench_logging.py [--repeats 11] [--snapshot-every 10]``.
 
 The tracker is the one the pipeline ships: the ``multi`` model of the default configuration
 (``conf/config.yaml``: ``model=both``, ``network=tuned``), built as the track stage builds it
-(:func:`pipeline.common.tracker_configs`). The measure is the tracker loop with logs over the
+(:func:`pipeline.config.networks.tracker_configs`). The measure is the tracker loop with logs over the
 tracker alone (``tracker.run`` on the whole drive), snapshot every 10 steps: ``full`` (MCAP +
 ``.rrd``, activity snapshots) and
 ``light`` (MCAP + ``.rrd``, no activity). Each case is timed ``--repeats`` times, the cases
@@ -31,10 +31,10 @@ import numpy as np
 
 from mcan.io import load_kitti_drive
 from mcan.tracker import Tracker, TrackerConfig
-from pipeline.common import tracker_configs
+from pipeline.config.networks import tracker_configs
+from pipeline.config.schema import register, to_object
 from pipeline.logs import LogSettings, track_with_logs
 from pipeline.run import CONF_DIR
-from pipeline.schema import register, to_object
 
 ROOT = Path(__file__).resolve().parents[1]
 KITTI = ROOT.parent / "shared" / "data" / "kitti" / "poses" / "00.txt"

@@ -47,8 +47,8 @@ import pandas as pd
 from hydra import compose, initialize_config_dir
 
 from pipeline.compute import local_ray_cluster, map_tasks, n_workers, ray_disconnect
+from pipeline.config.schema import ComputeConf, register
 from pipeline.run import CONF_DIR, run
-from pipeline.schema import ComputeConf, register
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "outputs" / "bench"

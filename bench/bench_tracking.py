@@ -131,7 +131,7 @@ def async_logging_alternative(work: Path, config: Path) -> dict[str, Any]:
     from omegaconf import OmegaConf
 
     sys.path.insert(0, str(ROOT))
-    from pipeline.mlflow_store import flat_params
+    from pipeline.records.mlflow_store import flat_params
 
     params = flat_params(OmegaConf.load(config))
     uri = f"sqlite:///{work / 'async.db'}"

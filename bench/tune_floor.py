@@ -182,7 +182,7 @@ def _suggest(trial: Any, net: str, fixed: dict[str, float] | None = None) -> Net
 
 
 def _write_conf(best: dict[str, Any], command: str, args: argparse.Namespace, runtime: float) -> None:
-    from pipeline.files import network_yaml_text
+    from pipeline.config.networks import network_yaml_text
 
     errs = ", ".join(f"{k} {v:.2e}" for k, v in best["errors"].items())
     header = [
@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(sampler=optuna.samplers.TPESampler(seed=args.seed, n_startup_trials=20))
     if args.start:
-        from pipeline.files import load_network_yaml
+        from pipeline.config.networks import load_network_yaml
 
         start_sheet, start_ring = load_network_yaml(ROOT / "conf" / "network" / f"{args.start}.yaml")
         study.enqueue_trial({f"{net}.{k}": v for net, par in (("ring", start_ring), ("sheet", start_sheet))

@@ -32,7 +32,7 @@ hydra:
     subdir: ${hydra.job.num}
   callbacks:
     # what is written to stderr while the config is composed is held until the run or sweep
-    # starts (a bad override then ends as one line: pipeline/overrides.py)
+    # starts (a bad override then ends as one line: pipeline/config/overrides.py)
     stderr:
       _target_: pipeline.run.StderrRelease
     # the run or sweep folder can be written (a read-only or full disk is one line, exit 2)
@@ -44,10 +44,10 @@ hydra:
     # every multirun is one MLflow parent run, each job a child run (tracking=off: none); listed
     # first so that it ends last (Hydra ends callbacks in reverse), after summary.csv is written
     tracking:
-      _target_: pipeline.mlflow_store.SweepTracking
+      _target_: pipeline.records.mlflow_store.SweepTracking
     # every multirun writes <sweep folder>/summary.csv (status and error of every job)
     summary:
-      _target_: pipeline.sweep.SweepSummary
+      _target_: pipeline.sweeps.sweep.SweepSummary
   job:
     chdir: false
     config:

@@ -28,7 +28,7 @@ Readings made here (documented choices):
 * The result is the fittest genome of the last evaluated generation.
 
 The module is pure numpy: the fitness is a caller-supplied *batch* function that evaluates a
-list of genomes, so the caller decides how to parallelise (see :mod:`pipeline.tune`). The whole
+list of genomes, so the caller decides how to parallelise (see :mod:`pipeline.stages.tune`). The whole
 run state (:class:`GAState`) is JSON-serialisable, including the generator state
 (``bit_generator.state``), so an interrupted run resumes exactly.
 """

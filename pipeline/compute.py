@@ -41,7 +41,7 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from mcan.errors import ConfigError
-from pipeline.schema import ComputeConf, Config
+from pipeline.config.schema import ComputeConf, Config
 
 __all__ = [
     "BACKENDS",
@@ -250,7 +250,7 @@ _WORKER = {"stop": False, "busy": False}
 def _worker_init(parent: int) -> None:
     """In a new worker process: watch the parent, and turn SIGINT/SIGTERM into a clean stop.
 
-    The first stop signal ends the task in progress with :class:`~pipeline.common.Interrupted`
+    The first stop signal ends the task in progress with :class:`~pipeline.errors.Interrupted`
     (so its files are finished, as in a single process) and makes every later task return at
     once; signals while idle, and repeated ones, only mark the stop.
     """
@@ -263,7 +263,7 @@ def _on_worker_signal(signum: int, frame: FrameType | None) -> None:
     first = not _WORKER["stop"]
     _WORKER["stop"] = True
     if first and _WORKER["busy"]:
-        from pipeline.common import Interrupted, Terminated
+        from pipeline.errors import Interrupted, Terminated
 
         raise Terminated("terminated (SIGTERM)") if signum == signal.SIGTERM else Interrupted("interrupted")
 

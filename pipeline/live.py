@@ -59,11 +59,11 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from mcan.drive import Drive, wrap_angle
 from mcan.errors import ConfigError, MCANError
-from pipeline.common import StageError, Terminated
+from pipeline.config.schema import Config
+from pipeline.errors import StageError, Terminated
 from pipeline.logs import pb
 from pipeline.logs.mcap_sink import JSON_SCHEMAS, _lonlat_transformer, _protobuf_schema
 from pipeline.logs.records import TIME_KEYS, heading_deg
-from pipeline.schema import Config
 
 __all__ = ["DEFAULT_PORT", "LiveServer", "load_source", "main", "replay"]
 
@@ -93,9 +93,9 @@ def _compose(overrides: Sequence[str]) -> Config:
     from hydra.errors import ConfigCompositionException, MissingConfigException
     from omegaconf.errors import OmegaConfBaseException
 
-    from pipeline.overrides import check_overrides
+    from pipeline.config.overrides import check_overrides
+    from pipeline.config.schema import register, to_object
     from pipeline.run import CONF_DIR
-    from pipeline.schema import register, to_object
 
     register()
     try:
@@ -110,8 +110,8 @@ def load_source(source: str, overrides: Sequence[str] = ()) -> tuple[Config, Dri
     """The configuration and the drive of ``source`` (see the module doc), checked as a run checks them."""
     from mcan.authors import check_dynamics
     from mcan.io import read_drive
+    from pipeline.config.validate import check_model, check_network
     from pipeline.sources import check_csv, check_rosbag
-    from pipeline.validate import check_model, check_network
 
     extra = _source_overrides(source)
     cfg = _compose([*extra, "stages=[generate]", "tracking=off", *overrides])
@@ -139,7 +139,7 @@ def make_tracker(cfg: Config, model: str | None) -> tuple[str, Any]:
     built as the track stage builds it."""
     from mcan.authors import ReferenceChanges
     from mcan.authors import make_tracker as build
-    from pipeline.common import network_conf, tracker_configs
+    from pipeline.config.networks import network_conf, tracker_configs
 
     names = list(cfg.model.trackers)
     if model is None:

@@ -29,24 +29,17 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from mcan.errors import ConfigError, MCANError
-from pipeline import mlflow_store
-from pipeline.common import (
-    Interrupted,
-    RunFailed,
-    StageError,
-    Terminated,
-    network_conf,
-    write_json_atomic,
-    write_text_atomic,
-)
 from pipeline.compute import check_launcher
-from pipeline.files import OUTPUT_ERRNOS, output_error
-from pipeline.logfile import to_log_file
-from pipeline.overrides import check_overrides
-from pipeline.resume import resume_args
-from pipeline.schema import Config, register, to_object
-from pipeline.status import RunRecord
-from pipeline.validate import STAGES, check_config
+from pipeline.config.networks import network_conf
+from pipeline.config.overrides import check_overrides
+from pipeline.config.schema import Config, register, to_object
+from pipeline.config.validate import STAGES, check_config
+from pipeline.errors import Interrupted, RunFailed, StageError, Terminated
+from pipeline.records import mlflow_store
+from pipeline.records.files import OUTPUT_ERRNOS, output_error, write_json_atomic, write_text_atomic
+from pipeline.records.logfile import to_log_file
+from pipeline.records.resume import resume_args
+from pipeline.records.status import RunRecord
 
 log = logging.getLogger("pipeline")
 
@@ -62,7 +55,7 @@ _STATE = {"task_started": False}
 
 
 def _tune(cfg: Config, run_dir: Path) -> dict[str, Any]:
-    from pipeline.tune import run_tune
+    from pipeline.stages.tune import run_tune
 
     return run_tune(cfg, run_dir / "tune")
 
@@ -70,7 +63,7 @@ def _tune(cfg: Config, run_dir: Path) -> dict[str, Any]:
 def run(cfg: DictConfig | Config, run_dir: str | Path) -> dict[str, Any]:
     """Run the configured stages into ``run_dir``; returns each stage's results and ``objective``.
 
-    Every setting is checked (:func:`pipeline.validate.check_config`) before anything is written.
+    Every setting is checked (:func:`pipeline.config.validate.check_config`) before anything is written.
     """
     c = to_object(cfg) if isinstance(cfg, DictConfig) else cfg
     run_dir = Path(run_dir)
@@ -84,7 +77,7 @@ def run(cfg: DictConfig | Config, run_dir: str | Path) -> dict[str, Any]:
         t0 = time.perf_counter()
         log.info("stage %s", stage)
         if stage == "generate":
-            from pipeline.generate import generate
+            from pipeline.stages.generate import generate
 
             results[stage] = generate(c, run_dir)
         elif stage == "tune":
@@ -92,15 +85,15 @@ def run(cfg: DictConfig | Config, run_dir: str | Path) -> dict[str, Any]:
             network = network_conf(run_dir / "tune" / "tuned_network.yaml")
             network.source = "tuned in this run (tune/tuned_network.yaml)"
         elif stage == "track":
-            from pipeline.track import track
+            from pipeline.stages.track import track
 
             results[stage] = track(c, run_dir, network=network)
             if c.report.speed_ranges:
-                from pipeline.studies import speed_range_study
+                from pipeline.stages.studies import speed_range_study
 
                 results["speed_range"] = speed_range_study(c, run_dir, network)
         elif stage == "score":
-            from pipeline.score import score
+            from pipeline.stages.score import score
 
             results[stage] = score(c, run_dir)
         timings[stage] = time.perf_counter() - t0
@@ -113,7 +106,7 @@ def run(cfg: DictConfig | Config, run_dir: str | Path) -> dict[str, Any]:
 
 def _print_results(res: dict[str, Any]) -> None:
     if "score" in res:
-        from pipeline.score import results_table, table1_markdown
+        from pipeline.stages.score import results_table, table1_markdown
 
         print("\n" + results_table(res["score"]["summary"]))
         if res["score"]["table1"] is not None:
@@ -347,7 +340,7 @@ class StderrRelease(Callback):
 
 def _config_error(args: list[str]) -> None:
     """Exit 2 with one line for a configuration Hydra could not compose (its own report if none is found)."""
-    from pipeline.schema import CLAIMED
+    from pipeline.config.schema import CLAIMED
 
     hydra_said = release_stderr(drop=True)
     for folder in map(Path, CLAIMED):  # a sweep folder claimed for jobs that never started: nothing to keep
@@ -368,8 +361,8 @@ def _sweep_exit(exc: SystemExit | None) -> None:
     The summary callback writes it at the end of a sweep; when the sweeper itself stopped
     first (Optuna raises once no trial completed), it is written here from the job records.
     """
-    from pipeline.schema import CLAIMED
-    from pipeline.sweep import LAST_SUMMARY, SWEEP_DIR, summarize_sweep
+    from pipeline.config.schema import CLAIMED
+    from pipeline.sweeps.sweep import LAST_SUMMARY, SWEEP_DIR, summarize_sweep
 
     frame = LAST_SUMMARY.get("frame")
     folder = SWEEP_DIR[0] if SWEEP_DIR else Path(CLAIMED[0]) if CLAIMED else None

@@ -315,7 +315,7 @@ def test_factory_and_errors(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_check_dynamics() -> None:
-    from pipeline.schema import Config, TrackerSpec
+    from pipeline.config.schema import Config, TrackerSpec
 
     cfg = Config()
     check_dynamics(cfg)

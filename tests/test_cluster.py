@@ -31,8 +31,8 @@ from test_generate_parallel import GEN, generated, unroutable
 from test_logs_mcap import read_mcap
 
 from pipeline.compute import local_ray_cluster, ray_disconnect
+from pipeline.config.schema import register
 from pipeline.run import CONF_DIR, run
-from pipeline.schema import register
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["data.n_drives=2", "data.length_km=0.6", "data.plot_map=false", "logs=off", "progress=false",

@@ -24,7 +24,7 @@ import pytest
 from outcomes import assert_the_ga_did_its_job, mean_ate
 
 from mcan.tracker import Tracker, TrackerConfig
-from pipeline.files import load_network_yaml
+from pipeline.config.networks import load_network_yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"

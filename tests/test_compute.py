@@ -19,8 +19,8 @@ from outcomes import TINY_BOUND, assert_tracked
 
 from mcan.errors import ConfigError
 from pipeline.compute import LAUNCHERS, check_compute, check_launcher, map_tasks
+from pipeline.config.schema import ComputeConf, register, to_object
 from pipeline.run import CONF_DIR, run
-from pipeline.schema import ComputeConf, register, to_object
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["data.n_drives=2", "data.length_km=0.6", "data.plot_map=false", "progress=false", "report.figures=false",

@@ -144,8 +144,8 @@ def test_pipeline_refuses_a_drive_beyond_the_range_before_tracking(tmp_path: Pat
     the drive, the step, the value and the range."""
     from hydra import compose, initialize_config_dir
 
+    from pipeline.config.schema import register
     from pipeline.run import CONF_DIR, run
-    from pipeline.schema import register
 
     register()
     over = ["data.n_drives=1", "data.length_km=0.6", "data.plot_map=false", "logs=off", "progress=false",

@@ -28,8 +28,17 @@ from mcan.ga import (
 )
 from mcan.params import NetworkParams
 from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET, Tracker, TrackerConfig
-from pipeline.schema import ComputeConf, Config, GAConf, GeneConf, ModelConf, NetworkConf, ParamsConf, TrackerSpec
-from pipeline.tune import GACollapseError, check_ga, load_network_yaml, run_tune
+from pipeline.config.schema import (
+    ComputeConf,
+    Config,
+    GAConf,
+    GeneConf,
+    ModelConf,
+    NetworkConf,
+    ParamsConf,
+    TrackerSpec,
+)
+from pipeline.stages.tune import GACollapseError, check_ga, load_network_yaml, run_tune
 
 GENES = (*PAPER_GENES, GeneSpec("iterations", "int", 1, 4, 1.0))
 ROOT = Path(__file__).resolve().parents[1]
@@ -307,8 +316,8 @@ def test_bad_target_is_an_error(tmp_path) -> None:  # type: ignore[no-untyped-de
 def test_the_wide_preset_holds_the_shipped_set_and_the_paper_preset_keeps_the_papers_ranges() -> None:
     from hydra import compose, initialize_config_dir
 
+    from pipeline.config.schema import register, to_object
     from pipeline.run import CONF_DIR
-    from pipeline.schema import register, to_object
 
     register()
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):

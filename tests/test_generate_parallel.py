@@ -23,10 +23,10 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from mcan.io import read_drive
+from pipeline.config.schema import register
 from pipeline.csn.errors import RouteError
 from pipeline.csn.network import StreetNetwork, save_graphml
 from pipeline.run import CONF_DIR, run
-from pipeline.schema import register
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Four short noisy city drives on the embedded Helsinki map (both random streams of a drive used).

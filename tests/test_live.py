@@ -386,7 +386,7 @@ def live_tool(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], int, Any,
 @pytest.mark.slow
 def test_live_replay_reaches_a_foxglove_client(live_tool: tuple[subprocess.Popen[str], int, Any, Path]) -> None:
     from mcan.tracker import Tracker
-    from pipeline.common import tracker_configs
+    from pipeline.config.networks import tracker_configs
 
     proc, port, drive, err_path = live_tool
     topics = ("/pose/estimate", "/tf", "/location/estimate", "/path/truth", "/metrics")
@@ -394,7 +394,7 @@ def test_live_replay_reaches_a_foxglove_client(live_tool: tuple[subprocess.Popen
     # the same tracker, batch, on the same input
     from test_pipeline import cfg_of
 
-    from pipeline.schema import to_object
+    from pipeline.config.schema import to_object
 
     cfg = to_object(cfg_of(*LIVE_OVERRIDES))
     tracker = Tracker(tracker_configs(cfg, cfg.network)["multi"])

@@ -27,10 +27,10 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from mcan.errors import ConfigError
-from pipeline.mlflow_store import RECORD, check_tracking, flat_params, resolve_uri, store_lock
+from pipeline.config.schema import register, to_object
+from pipeline.records.mlflow_store import RECORD, check_tracking, flat_params, resolve_uri, store_lock
+from pipeline.records.status import process_alive, this_process
 from pipeline.run import CONF_DIR
-from pipeline.schema import register, to_object
-from pipeline.status import process_alive, this_process
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -519,7 +519,7 @@ def make_ui(db: Path, tmp_path: Path) -> Iterator[tuple[str, subprocess.Popen[st
     """``make ui`` on the store ``db`` on a free port: its base URL and process (its first line unread)."""
     port = _free_port()
     with (tmp_path / "ui.log").open("w") as err:
-        proc = subprocess.Popen([sys.executable, "-m", "pipeline.mlflow_store", "ui", "--port", str(port),
+        proc = subprocess.Popen([sys.executable, "-m", "pipeline.records.mlflow_store", "ui", "--port", str(port),
                                  f"tracking.uri={store(db)}"], cwd=ROOT, stdout=subprocess.PIPE, stderr=err,
                                 text=True, start_new_session=True)
     try:

@@ -6,10 +6,10 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from mcan.errors import ConfigError
+from pipeline.config.schema import register, to_object
+from pipeline.config.validate import check_config
 from pipeline.run import CONF_DIR
-from pipeline.schema import register, to_object
-from pipeline.studies import _study_names
-from pipeline.validate import check_config
+from pipeline.stages.studies import _study_names
 
 
 def _cfg(*overrides: str):  # type: ignore[no-untyped-def]

@@ -15,11 +15,11 @@ from mcan.drive import Drive, integrate
 from mcan.errors import ConfigError
 from mcan.io import read_drive
 from mcan.metrics import paper_ate_per_m, path_length
+from pipeline.config.schema import register
+from pipeline.config.validate import check_config
 from pipeline.csn.noise import OdometryNoise, apply_noise
 from pipeline.run import CONF_DIR, run
-from pipeline.schema import register
-from pipeline.studies import true_distance
-from pipeline.validate import check_config
+from pipeline.stages.studies import true_distance
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["data.n_drives=1", "data.length_km=0.6", "data.plot_map=false", "logs=off", "progress=false",
@@ -98,7 +98,7 @@ def test_noise_study_reports_trackers_and_dead_reckoning_side_by_side(noisy_run:
 
 
 def test_study_levels_are_checked_before_any_stage() -> None:
-    from pipeline.schema import to_object
+    from pipeline.config.schema import to_object
 
     with pytest.raises(ConfigError, match=r"report\.noise_study\.speed_white: level -0\.1 must be a finite number >="):
         check_config(to_object(cfg_of(*TINY, "report.noise_study.speed_white=[-0.1]")))
@@ -107,7 +107,7 @@ def test_study_levels_are_checked_before_any_stage() -> None:
 
 
 def test_a_network_that_cannot_track_fails_before_any_stage(tmp_path: Path) -> None:
-    from pipeline.schema import to_object
+    from pipeline.config.schema import to_object
 
     with pytest.raises(ConfigError, match=r"^network\.sheet, model\.trackers\.\w+: sheet network \(.*gamma=0,.*\): "
                                           r"the bump does not move"):

@@ -13,8 +13,8 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import DictConfig
 from omegaconf.errors import ValidationError
 
+from pipeline.config.schema import register
 from pipeline.run import CONF_DIR, run
-from pipeline.schema import register
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = Path(CONF_DIR)
@@ -193,7 +193,7 @@ def test_a_required_value_left_unset_is_named(tmp_path: Path) -> None:
 
 def test_shipped_network_files_load_and_default_matches_the_library() -> None:
     from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET
-    from pipeline.files import load_network_yaml
+    from pipeline.config.networks import load_network_yaml
 
     assert load_network_yaml(CONF / "network" / "default.yaml") == (DEFAULT_SHEET, DEFAULT_RING)
     sheet, ring = load_network_yaml(CONF / "network" / "tuned.yaml")
@@ -204,7 +204,7 @@ def test_shipped_network_files_load_and_default_matches_the_library() -> None:
 
 def test_network_file_override(tmp_path: Path) -> None:
     from mcan.params import NetworkParams
-    from pipeline.files import load_network_yaml, write_network_yaml
+    from pipeline.config.networks import load_network_yaml, write_network_yaml
 
     f = write_network_yaml(tmp_path / "p.yaml", NetworkParams(3, 2, 0.6, 1e-3, 2), NetworkParams(4, 3, 2.0, 5e-3, 2))
     run(cfg_of(*TINY, f"network.file={f}", "stages=[generate,track]"), tmp_path / "r")
@@ -228,6 +228,6 @@ def test_reproduce_beats_the_paper_on_every_row(tmp_path: Path, paper_root: Path
 
 
 def test_short_drive_totals_are_in_metres() -> None:
-    from pipeline.generate import distance_text
+    from pipeline.stages.generate import distance_text
 
     assert [distance_text(x) for x in (12.4, 999.4, 999.6, 12345.0)] == ["12 m", "999 m", "1.0 km", "12.3 km"]

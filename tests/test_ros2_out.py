@@ -19,7 +19,7 @@ from mcan.drive import Drive, wrap_angle
 from mcan.errors import DataFormatError
 from mcan.io.table import write_drive
 from mcan.tracker import Tracker, TrackerConfig
-from pipeline.ros2_out import (
+from pipeline.logs.ros2_out import (
     BAG_VERSION,
     ODOM_QOS,
     ODOM_TOPIC,

@@ -21,7 +21,7 @@ from mcan.errors import ConfigError, DataFormatError
 from mcan.io import read_drive
 from mcan.metrics import paper_ate_per_m
 from mcan.tracker import Tracker, TrackerConfig
-from pipeline.ros2_out import ODOM_TOPIC, REFERENCE_TOPIC
+from pipeline.logs.ros2_out import ODOM_TOPIC, REFERENCE_TOPIC
 from pipeline.sources.rosbag import check_rosbag, read_rosbag_drive
 
 STORE = get_typestore(Stores.ROS2_HUMBLE)

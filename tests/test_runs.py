@@ -24,8 +24,8 @@ from hydra import compose, initialize_config_dir
 from outcomes import assert_the_ga_did_its_job
 
 from mcan.errors import ConfigError
+from pipeline.config.schema import register
 from pipeline.run import CONF_DIR, run
-from pipeline.schema import register
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["data.n_drives=1", "data.length_km=0.6", "data.plot_map=false", "logs=off", "progress=false", "tracking=off",

@@ -204,7 +204,7 @@ def test_shipped_parameters_reach_the_error_floor_on_every_table1_row() -> None:
     from mcan.io import load_kitti_drive, load_paper_drive, paper_city_files
     from mcan.io.paper import path_index
     from mcan.metrics import paper_ate_per_m
-    from pipeline.files import load_network_yaml
+    from pipeline.config.networks import load_network_yaml
 
     sheet, ring = load_network_yaml(Path(__file__).resolve().parents[1] / "conf" / "network" / "tuned.yaml")
     tracker = Tracker(TrackerConfig.multiscale(sheet=sheet, ring=ring))

@@ -7,7 +7,7 @@
 # A failed job is recorded (Optuna marks the trial failed, its error a user attribute) and the
 # sweep goes on; the summary table of every job is written to <sweep folder>/summary.csv
 # afterwards. Running it again continues the stored study with new parameters
-# (pipeline/optuna_sweeper.py: a sampler seed per trial, stale trials marked failed).
+# (pipeline/sweeps/optuna_sweeper.py: a sampler seed per trial, stale trials marked failed).
 # Integer ranges: int(interval(1, 3)) is 1, 2 or 3 under Optuna; range(1, 4) would be 1..4 here
 # (Optuna's bounds are inclusive) but 1..3 under Hydra's basic sweeper.
 defaults:

@@ -18,7 +18,7 @@ Output folder of :func:`write_city_drives`::
 
 All drives are generated in memory first; files are then written one by one, each via a
 temporary file and a rename, so an error never leaves a half-written or corrupted file and
-earlier outputs stay intact. The pipeline's ``generate`` stage (:mod:`pipeline.generate`) instead has
+earlier outputs stay intact. The pipeline's ``generate`` stage (:mod:`pipeline.stages.generate`) instead has
 the ``compute`` backend's workers make and write each drive (:func:`generate_drive`,
 :func:`write_drive_file`), then writes the summary and the map (:func:`finish_drives_folder`);
 as each drive depends on ``seed`` and its index only, the files are the same bytes whatever ran
@@ -47,7 +47,7 @@ from pipeline.csn.errors import RouteError
 from pipeline.csn.network import StreetNetwork
 from pipeline.csn.noise import OdometryNoise, apply_noise
 from pipeline.csn.routes import plan_route, trim_route
-from pipeline.files import write_text_atomic
+from pipeline.records.files import write_text_atomic
 
 log = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ to the speed (0.02 = "2 % white speed noise"); ``bias_*`` and ``sigma_*`` are pe
 depend on the drive's ``dt``.
 
 The ground truth of a noisy drive is the clean one, so errors per metre divide by the true
-distance travelled (:func:`pipeline.studies.true_distance`), not by the sum of the noisy speeds.
+distance travelled (:func:`pipeline.stages.studies.true_distance`), not by the sum of the noisy speeds.
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from mcan.errors import MCANError
-from pipeline.common import StageError
+from pipeline.errors import StageError
 
 
 def main(argv: list[str] | None = None) -> int:

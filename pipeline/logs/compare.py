@@ -51,10 +51,11 @@ from numpy.typing import NDArray
 
 from mcan.errors import MCANError
 from mcan.io import read_drive
-from pipeline.common import TRACK_INDEX, StageError
+from pipeline.errors import StageError
 from pipeline.logs.rerun_sink import FLIP
+from pipeline.records.layout import TRACK_INDEX
+from pipeline.records.status import read_status
 from pipeline.sources.stamped import covered_poses, reference_of
-from pipeline.status import read_status
 
 __all__ = ["APPLICATION_ID", "PALETTE", "TRUTH_COLOR", "Estimate", "Run", "compare", "contrast",
            "differing_overrides", "entity", "error_summary", "read_run"]

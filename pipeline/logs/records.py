@@ -18,8 +18,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from mcan.drive import Drive
 from mcan.tracker import Tracker, TrackResult
-from pipeline import provenance
 from pipeline.logs.settings import LogSettings
+from pipeline.records import provenance
 
 __all__ = [
     "Event",
@@ -280,7 +280,7 @@ _VERSION_PACKAGES = (
 
 def package_versions() -> dict[str, str]:
     """Versions of Python and of the packages that shape a run and its files (looked up once
-    per process, :func:`pipeline.provenance.package_versions`)."""
+    per process, :func:`pipeline.records.provenance.package_versions`)."""
     return provenance.package_versions(_VERSION_PACKAGES)
 
 

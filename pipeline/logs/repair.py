@@ -38,9 +38,9 @@ from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from pipeline.common import StageError
-from pipeline.files import write_text_atomic
-from pipeline.status import STATUS, process_alive, read_status
+from pipeline.errors import StageError
+from pipeline.records.files import write_text_atomic
+from pipeline.records.status import STATUS, process_alive, read_status
 
 __all__ = ["Repaired", "mcap_complete", "mcap_last_step", "repair_mcap", "repair_rrd", "repair_run", "rerun_cli",
            "rrd_complete", "rrd_last_step"]

@@ -34,7 +34,7 @@ from urllib.parse import quote
 
 import numpy as np
 
-from pipeline.common import StageError
+from pipeline.errors import StageError
 
 ROOT = Path(__file__).resolve().parents[2]
 KITTI00 = ROOT.parent / "shared" / "data" / "kitti" / "poses" / "00.txt"

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from mcan.errors import ConfigError
-from pipeline.schema import LogsConf
+from pipeline.config.schema import LogsConf
 
 __all__ = ["BLOCK_STEPS", "COMPRESSIONS", "FLUSH_SECONDS", "LEVELS", "LIVE_URL", "LogSettings", "check_live_viewer",
            "check_logs", "live_url_problem"]

@@ -77,7 +77,7 @@ def _has(frame: pd.DataFrame, *names: str) -> bool:
 
 
 def read_csv_drive(d: Any, *, name: str | None = None) -> StampedDrive:
-    """Read the drive that ``d`` (the ``data`` config: :class:`pipeline.schema.DataConf`) describes."""
+    """Read the drive that ``d`` (the ``data`` config: :class:`pipeline.config.schema.DataConf`) describes."""
     path = Path(d.file)
     frame = _table(path)
     c = d.columns

@@ -57,7 +57,7 @@ from numpy.typing import NDArray
 
 from mcan.errors import ConfigError, DataFormatError
 from mcan.io.stamped import TWIST_RULES, yaw_from_quaternion
-from pipeline.common import log
+from pipeline import log
 from pipeline.sources.stamped import OdometrySeries, PoseSeries, StampedDrive, build_drive, check_gap
 
 __all__ = ["NAVSAT", "POSE_TYPES", "TRUTH_TYPES", "TWIST_TYPES", "bag_topics", "check_rosbag", "project_fixes",
@@ -258,7 +258,7 @@ def _types_for(odom_from: str) -> dict[str, Callable[[Any], Any]]:
 
 
 def read_rosbag_drive(d: Any, *, name: str | None = None) -> StampedDrive:
-    """Read the drive that ``d`` (the ``data`` config: :class:`pipeline.schema.DataConf`) describes."""
+    """Read the drive that ``d`` (the ``data`` config: :class:`pipeline.config.schema.DataConf`) describes."""
     bag = Path(d.bag)
     with _open(bag) as reader:
         topics = {t: (i.msgtype or "?", int(i.msgcount)) for t, i in reader.topics.items()}

@@ -47,7 +47,7 @@ from mcan.drive import Drive, integrate
 from mcan.errors import ConfigError, DataFormatError
 from mcan.io.stamped import check_stamps, interpolate_poses, steps_from_positions, steps_from_twist
 from mcan.metrics import umeyama_se2
-from pipeline.common import log
+from pipeline import log
 
 __all__ = ["SAME_AS_ODOMETRY", "TRUTH_ALIGN_M", "TRUTH_MAX_GAP_S", "OdometrySeries", "PoseSeries", "StampedDrive",
            "build_drive", "check_gap", "covered_poses", "scored_part", "truth_notes"]

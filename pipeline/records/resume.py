@@ -19,7 +19,7 @@ from pathlib import Path
 import yaml
 
 from mcan.errors import ConfigError
-from pipeline.status import process_alive, read_status
+from pipeline.records.status import process_alive, read_status
 
 __all__ = ["resume_args"]
 

@@ -20,7 +20,7 @@ nothing. What one run puts on record:
 
 Cost. Importing mlflow and opening its SQL store takes 1.5-2 s of CPU, more than a run may spend
 on tracking. So :func:`start` hands the work to a helper process (``python -m
-pipeline.mlflow_store helper``): it imports mlflow and opens the MLflow run while the stages
+pipeline.records.mlflow_store helper``): it imports mlflow and opens the MLflow run while the stages
 compute, and :meth:`Tracker.finish` sends it the outcome through a pipe and waits for the
 files to be logged. If the pipeline process dies before it finishes (``kill -9``), the pipe
 closes and the helper records the run as KILLED. If both die, the run stays RUNNING until the
@@ -60,8 +60,8 @@ from hydra.experimental.callback import Callback
 if TYPE_CHECKING:
     from omegaconf import DictConfig
 
-    from pipeline.schema import Config
-    from pipeline.status import RunRecord
+    from pipeline.config.schema import Config
+    from pipeline.records.status import RunRecord
 
 log = logging.getLogger("pipeline.tracking")
 
@@ -349,7 +349,7 @@ class _Recording:
         with store_lock(msg["uri"]):  # the first client of a new database file creates its tables
             self.client = MlflowClient(tracking_uri=msg["uri"])
             self.experiment_id = self._experiment(msg["experiment"], msg.get("artifact_root"))
-        from pipeline.status import this_process
+        from pipeline.records.status import this_process
 
         me = this_process()  # the recorder: with the pipeline's process gone too, the run is stale
         tags = {**msg["tags"], "recorder_pid": str(me["pid"]), "recorder_pid_started": str(me["pid_started"])}
@@ -470,7 +470,7 @@ def mark_stale(client: Any, keep: str | None = None) -> list[str]:
 
     from mlflow.entities import ViewType
 
-    from pipeline.status import process_alive
+    from pipeline.records.status import process_alive
 
     host = socket.gethostname()
     ids = [e.experiment_id for e in _pages(client.search_experiments, view_type=ViewType.ACTIVE_ONLY)]
@@ -517,7 +517,7 @@ def _close_stale(client: Any, run: Any, host: str) -> None:
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    from pipeline.files import write_text_atomic
+    from pipeline.records.files import write_text_atomic
 
     write_text_atomic(path, json.dumps(data, indent=2) + "\n")
 
@@ -685,7 +685,7 @@ class Tracker:
 
     def _say_outcome(self, status: str, done: bool, wait: float, quiet: bool) -> str | None:
         """One line on the record at the end of the run (see :meth:`finish`); the run id when it is or will be whole."""
-        from pipeline.logfile import to_log_file
+        from pipeline.records.logfile import to_log_file
 
         say = functools.partial(to_log_file, log.name) if quiet else log.log
         folder = self._folder or Path()
@@ -750,7 +750,7 @@ def _spawn(msg: dict[str, Any], folder: Path, timeout_s: float, wait_s: float,
     folder.mkdir(parents=True, exist_ok=True)
     with (folder / HELPER_LOG).open("ab") as err:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "pipeline.mlflow_store", "helper"], stdin=subprocess.PIPE,
+            [sys.executable, "-m", "pipeline.records.mlflow_store", "helper"], stdin=subprocess.PIPE,
             stdout=subprocess.PIPE, stderr=err, cwd=Path(__file__).resolve().parents[1], start_new_session=True,
             env={**os.environ, **QUIET_ENV})
     assert proc.stdin is not None
@@ -785,15 +785,15 @@ def _sweep_parent(job_dir: Path) -> dict[str, Any] | None:
 
 
 def _base_tags(cfg: Config | DictConfig, record: RunRecord | None, kind: str) -> dict[str, str]:
-    from pipeline.status import this_process
+    from pipeline.records.status import this_process
 
     if record is not None:
         git = record.data.get("git") or {}
         command = record.data.get("command") or ""
         proc = {k: record.data.get(k) for k in ("pid", "host", "pid_started")}
     else:
-        from pipeline.provenance import git_info
-        from pipeline.status import command_line
+        from pipeline.records.provenance import git_info
+        from pipeline.records.status import command_line
 
         git, command, proc = git_info(), command_line(), this_process()
     commit = git.get("commit") or "unknown"
@@ -925,7 +925,7 @@ def _ui(args: list[str]) -> int:
 
     from hydra import compose, initialize_config_dir
 
-    from pipeline.schema import register
+    from pipeline.config.schema import register
 
     parser = argparse.ArgumentParser(prog="make ui", description="MLflow UI of the tracking store")
     parser.add_argument("--port", type=int, default=5000)
@@ -964,13 +964,13 @@ def _ui(args: list[str]) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m pipeline.mlflow_store helper`` (internal) or ``ui [--port N] [overrides]``."""
+    """``python -m pipeline.records.mlflow_store helper`` (internal) or ``ui [--port N] [overrides]``."""
     args = list(sys.argv[1:] if argv is None else argv)
     if args[:1] == ["helper"]:
         return _helper()
     if args[:1] == ["ui"]:
         return _ui(args[1:])
-    print("usage: python -m pipeline.mlflow_store ui [--port N] [tracking.uri=...]", file=sys.stderr)
+    print("usage: python -m pipeline.records.mlflow_store ui [--port N] [tracking.uri=...]", file=sys.stderr)
     return 2
 
 

@@ -1,8 +1,11 @@
-"""The ``tune`` stage: genetic-algorithm tuning of the ring and sheet parameters (paper III-D).
+"""Stage ``tune``: genetic-algorithm tuning of the ring and sheet parameters (paper III-D).
+
+Reads the config only (the fitness inputs are velocities drawn from the ``ga`` settings and ``seed``);
+writes the files below into ``tune/``; the later stages of the run use ``tune/tuned_network.yaml``.
 
 :func:`run_tune` runs Algorithm 1 (:mod:`mcan.ga`) first on the head-direction ring and then on
 the multiscale sheets (whose fitness uses the ring just tuned). Every setting comes from the
-run's config: the ``ga`` group (:class:`pipeline.schema.GAConf`, whose algorithm settings are
+run's config: the ``ga`` group (:class:`pipeline.config.schema.GAConf`, whose algorithm settings are
 :class:`mcan.ga.GASettings`), ``seed``, the ``multi`` tracker of the ``model`` group (the
 architecture the sheets are tuned in), ``network`` (the base parameters: genes not tuned keep
 them) and ``compute`` (where the fitnesses run). It writes into ``out_dir``:
@@ -75,10 +78,16 @@ from mcan.fitness import RING_FITNESS_SHEET, Evaluation, draw_velocities, evalua
 from mcan.ga import BatchFitness, GAState, GeneSpec, Genome, genes_from_dicts, run_ga
 from mcan.params import NetworkParams
 from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET, Tracker, TrackerConfig
-from pipeline.common import network_conf, network_params
 from pipeline.compute import map_tasks
-from pipeline.files import load_network_yaml, network_yaml_text, write_network_yaml, write_text_atomic
-from pipeline.schema import Config, TrackerSpec
+from pipeline.config.networks import (
+    load_network_yaml,
+    network_conf,
+    network_params,
+    network_yaml_text,
+    write_network_yaml,
+)
+from pipeline.config.schema import Config, TrackerSpec
+from pipeline.records.files import write_text_atomic
 
 __all__ = [
     "TARGETS",

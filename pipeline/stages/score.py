@@ -1,5 +1,8 @@
 """Stage ``score``: metrics per drive and per data set, the results table and the figures.
 
+Reads ``estimates/index.csv``, the estimates and the drive tables it lists (this run's, or
+those of ``input=<run folder>``) and ``data/skipped.csv``.
+
 Writes ``metrics.csv`` (one row per model and drive: the paper's ATE/m, the standard ATE with
 alignment none / origin / SE(2), ATE per metre, max and final error, distance), ``metrics.json``
 (per data set and model: mean and population std of each metric), ``report.md``, figures under
@@ -18,19 +21,14 @@ import pandas as pd
 
 from mcan.io import read_drive
 from mcan.metrics import evaluate, position_errors, segment_errors
-from pipeline.common import (
-    TRACK_INDEX,
-    StageError,
-    find_input,
-    log,
-    write_csv_atomic,
-    write_json_atomic,
-    write_text_atomic,
-)
-from pipeline.schema import Config
+from pipeline import log
+from pipeline.config.schema import Config
+from pipeline.config.validate import resolve_objective
+from pipeline.errors import StageError
+from pipeline.records.files import write_csv_atomic, write_json_atomic, write_text_atomic
+from pipeline.records.layout import TRACK_INDEX, find_input
 from pipeline.sources.stamped import reference_of, scored_part, truth_notes
-from pipeline.studies import noise_study, true_distance
-from pipeline.validate import resolve_objective
+from pipeline.stages.studies import noise_study, true_distance
 
 __all__ = ["PAPER_TABLE1", "results_table", "score", "table1_markdown"]
 

@@ -22,12 +22,12 @@ from mcan.errors import ConfigError
 from mcan.params import NetworkParams
 from mcan.tracker import TrackerConfig
 from pipeline.compute import check_compute, check_compute_reachable
+from pipeline.config.schema import Config
 from pipeline.logs.settings import check_live_viewer, check_logs
-from pipeline.mlflow_store import check_tracking
-from pipeline.schema import Config
+from pipeline.records.mlflow_store import check_tracking
 from pipeline.sources import check_csv, check_rosbag
-from pipeline.studies import check_noise_study, check_trackers
-from pipeline.tune import check_ga
+from pipeline.stages.studies import check_noise_study, check_trackers
+from pipeline.stages.tune import check_ga
 
 __all__ = ["CHECKS", "check_config", "resolve_objective"]
 
@@ -120,7 +120,7 @@ def check_model(cfg: Config) -> None:
 def check_network(cfg: Config) -> None:
     """Sheet and ring parameters, or the parameter file that replaces them."""
     if cfg.network.file:
-        from pipeline.files import load_network_yaml
+        from pipeline.config.networks import load_network_yaml
 
         _exists("network.file", cfg.network.file, folder=False)
         load_network_yaml(cfg.network.file)

@@ -1,4 +1,6 @@
-"""Extra experiments of the paper's figures that need the trackers again.
+"""Studies of the score stage: extra experiments of the paper's figures that need the trackers again.
+
+They read the run's drive tables (``data/index.csv``) and write beside the score's files.
 
 :func:`speed_range_study` — the paper's Fig. 3: ATE/m of the single- and multiscale trackers
 on the Berlin drives when the Table I speeds are drawn from ``U(0, r)`` for growing ``r``
@@ -32,9 +34,11 @@ from mcan.errors import ConfigError, NetworkCollapseError
 from mcan.io import read_drive
 from mcan.metrics import paper_ate_per_m, path_length
 from mcan.tracker import Tracker
-from pipeline.common import PARAMS, find_input, log, network_conf, read_index, tracker_configs, write_csv_atomic
-from pipeline.files import write_text_atomic
-from pipeline.schema import Config, NetworkConf
+from pipeline import log
+from pipeline.config.networks import network_conf, tracker_configs
+from pipeline.config.schema import Config, NetworkConf
+from pipeline.records.files import write_csv_atomic, write_text_atomic
+from pipeline.records.layout import PARAMS, find_input, read_index
 
 __all__ = ["NOISE_KINDS", "check_noise_study", "check_trackers", "noise_study", "speed_range_study", "true_distance"]
 
@@ -116,7 +120,7 @@ def check_trackers(cfg: Config) -> None:
     cannot follow ``model.max_turn`` is a :class:`ConfigError` naming ``network.sheet`` or
     ``network.ring`` (and the parameter file), before any stage runs. Only for the ``track``
     stage with ``model.dynamics=mcan``, and not when the ``tune`` stage runs first: then track
-    uses the tuned networks, and :func:`pipeline.tune.check_ga` checks what the tuning keeps fixed.
+    uses the tuned networks, and :func:`pipeline.stages.tune.check_ga` checks what the tuning keeps fixed.
     """
     if "track" not in cfg.stages or "tune" in cfg.stages or cfg.model.dynamics != "mcan" or not cfg.model.trackers:
         return

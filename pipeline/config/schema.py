@@ -236,7 +236,7 @@ class LogsConf:
 
 @dataclass
 class TrackingConf:
-    """MLflow experiment tracking of every run and sweep job (see :mod:`pipeline.mlflow_store`)."""
+    """MLflow experiment tracking of every run and sweep job (see :mod:`pipeline.records.mlflow_store`)."""
 
     enabled: bool = True
     uri: str = "sqlite:///outputs/mlflow.db"  # sqlite:///<file> (relative to the working directory) or http(s)://host:port
@@ -248,7 +248,7 @@ class TrackingConf:
 
 @dataclass
 class NoiseStudyConf:
-    """Robustness study (:func:`pipeline.studies.noise_study`): noise levels per kind; all empty = skip."""
+    """Robustness study (:func:`pipeline.stages.studies.noise_study`): noise levels per kind; all empty = skip."""
 
     # data sets (Berlin, kitti) or drives (kitti/00) to study; `all` or [] = every drive of the run
     datasets: Any = field(default_factory=list)
@@ -372,7 +372,7 @@ def to_object(cfg: DictConfig) -> Config:
     try:
         merged = OmegaConf.merge(schema, plain)
     except (ConfigKeyError, ConfigAttributeError) as exc:  # a key the schema does not have (+netwrk.x=1)
-        from pipeline.overrides import nearest_key
+        from pipeline.config.overrides import nearest_key
 
         raise ConfigError(f"{exc.full_key}: no such key{nearest_key(str(exc.full_key), schema)}") from exc
     obj = OmegaConf.to_object(merged)

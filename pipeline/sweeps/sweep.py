@@ -22,8 +22,8 @@ import yaml
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
-from pipeline.common import write_csv_atomic
-from pipeline.status import read_status
+from pipeline.records.files import write_csv_atomic
+from pipeline.records.status import read_status
 
 log = logging.getLogger("pipeline.sweep")
 

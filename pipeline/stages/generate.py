@@ -39,9 +39,13 @@ from mcan.errors import MCANError
 from mcan.io import load_kitti_drive, load_paper_drive, paper_city_files, write_drive
 from mcan.io.paper import path_index
 from mcan.vehicle import BicycleParams
-from pipeline.common import INDEX, StageError, log, progress, safe_name, write_csv_atomic
+from pipeline import log
 from pipeline.compute import Shared, map_tasks, shared
-from pipeline.schema import Config
+from pipeline.config.schema import Config
+from pipeline.errors import StageError
+from pipeline.records.files import write_csv_atomic
+from pipeline.records.layout import INDEX, safe_name
+from pipeline.stages.progress import progress
 
 if TYPE_CHECKING:
     from pipeline.csn import OdometryNoise, StreetNetwork

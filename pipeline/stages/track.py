@@ -1,5 +1,9 @@
 """Stage ``track``: run every tracker of the ``model`` group over every drive of the run.
 
+Reads ``data/index.csv`` and the drive tables it lists (this run's, or those of
+``input=<run folder>``) and the network parameters (the ``network`` group, or
+``tune/tuned_network.yaml`` when this run tuned them).
+
 Writes ``estimates/<model>/<dataset>/<drive>.parquet`` (per pose: ``step``, ``x``, ``y``,
 ``heading``, ``scale_index`` (-1 for the start pose) and the wraparound buffers
 ``wrap_x_k``/``wrap_y_k`` per sheet), ``estimates/index.csv`` (status per model and drive; the
@@ -30,20 +34,13 @@ from mcan.drive import Drive
 from mcan.errors import NetworkCollapseError
 from mcan.io import read_drive
 from mcan.tracker import Tracker, TrackerConfig, TrackResult
-from pipeline.common import (
-    PARAMS,
-    TRACK_INDEX,
-    log,
-    network_text,
-    progress,
-    read_index,
-    safe_name,
-    tracker_configs,
-    write_csv_atomic,
-    write_text_atomic,
-)
+from pipeline import log
 from pipeline.compute import map_tasks
-from pipeline.schema import Config, NetworkConf
+from pipeline.config.networks import network_text, tracker_configs
+from pipeline.config.schema import Config, NetworkConf
+from pipeline.records.files import write_csv_atomic, write_text_atomic
+from pipeline.records.layout import PARAMS, TRACK_INDEX, read_index, safe_name
+from pipeline.stages.progress import progress
 
 __all__ = ["DriveTask", "TrackContext", "estimates_frame", "track", "track_drive"]
 
@@ -176,7 +173,7 @@ def track_drive(ctx: TrackContext, task: DriveTask) -> dict[str, Any]:
     else:
         out = _write_estimates(ctx, task, drive, res)
         if ctx.cfg.logs.ros2_odometry:
-            from pipeline.ros2_out import write_estimate_odometry
+            from pipeline.logs.ros2_out import write_estimate_odometry
 
             write_estimate_odometry(ctx.data_root / task.file, drive, res.x, res.y, res.heading,
                                     ctx.run_dir / "ros2" / task.model / safe_name(drive.name),

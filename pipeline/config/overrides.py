@@ -75,7 +75,7 @@ def _compose(config_dir: str, overrides: Sequence[str]) -> Any:
 
 def _keys_without(config_dir: str, overrides: Sequence[str], culprit: str) -> Any:
     """The configuration composed without the failing override (where to look for the right key)."""
-    from pipeline.schema import Config
+    from pipeline.config.schema import Config
 
     try:
         return _compose(config_dir, [o for o in overrides if o != culprit])
@@ -112,7 +112,7 @@ def check_overrides(args: Sequence[str], *, config_dir: str) -> None:
         overrides = [_first_value(parser, t) for t in texts]
     except OverrideParseException as exc:
         raise ConfigError(str(exc).splitlines()[0]) from exc
-    from pipeline.schema import register, to_object
+    from pipeline.config.schema import register, to_object
 
     register()
     try:

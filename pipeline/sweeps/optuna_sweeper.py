@@ -42,7 +42,7 @@ from hydra_plugins.hydra_optuna_sweeper._impl import OptunaSweeperImpl
 from omegaconf import DictConfig
 from optuna.trial import Trial, TrialState
 
-from pipeline.status import process_alive, read_status, this_process
+from pipeline.records.status import process_alive, read_status, this_process
 
 __all__ = ["StudySweeperImpl", "mark_stale_trials"]
 

@@ -32,8 +32,8 @@ from typing import Any
 
 import psutil
 
-from pipeline.files import write_in_place, write_text_atomic
-from pipeline.provenance import git_info, package_versions
+from pipeline.records.files import write_in_place, write_text_atomic
+from pipeline.records.provenance import git_info, package_versions
 
 __all__ = ["STATUS", "RunRecord", "command_line", "process_alive", "read_status", "this_process"]
 
