@@ -2,8 +2,8 @@
 official protobuf classes, on the messages they encode.
 
 For each case (an estimated path of 500 poses as ``foxglove.PosesInFrame``, a 361-point ring
-curve as ``foxglove.LinePrimitive``, 50 ``/tf`` frames and 50 ``LocationFix`` stamps, the shapes
-one 512-step block of a ``logs=full`` run writes), both encoders build the same message; the
+curve as ``foxglove.LinePrimitive``, and the 512 ``/tf`` messages of one block, the shapes a
+``logs=full`` run writes), both encoders build the same messages; the
 script first checks that the two byte strings decode to equal messages with the official
 classes, then times each (median of interleaved repeats) and reports the ratio
 ``protobuf_s / pb_s``. The encoders are kept only while they are much faster than protobuf on
@@ -29,10 +29,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
-from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from google.protobuf.message import Message
 
@@ -84,51 +82,44 @@ def _line_cases(n: int = 361) -> tuple[Callable[[], bytes], Callable[[], bytes],
     return fast, slow, LinePrimitive
 
 
-def _tf_cases(n: int = 50) -> tuple[Callable[[], bytes], Callable[[], bytes], type[Message]]:
+def _tf_cases(n: int = 512) -> tuple[Callable[[], list[bytes]], Callable[[], list[bytes]], type[Message]]:
+    """A block's ``/tf`` messages as the MCAP sink builds them: one per step, each with the estimate's
+    and the truth's transform, the whole block encoded at once (numpy byte matrices)."""
+    from pipeline.logs import mcap_sink as ms
+
     rng = np.random.default_rng(1)
-    x, y, h = rng.normal(0, 500, n), rng.normal(0, 500, n), rng.uniform(-math.pi, math.pi, n)
+    x, y, h = (rng.normal(0, 500, (2, n)), rng.normal(0, 500, (2, n)), rng.uniform(-math.pi, math.pi, (2, n)))
     ns = T0 + np.arange(n) * 100_000_000
-    stamp, tr, rot = (pb.field_number(FrameTransform, f) for f in ("timestamp", "translation", "rotation"))
-    frames = pb.field_bytes(pb.field_number(FrameTransform, "parent_frame_id"), b"map") + pb.field_bytes(
-        pb.field_number(FrameTransform, "child_frame_id"), b"base_link")
-    outer = pb.field_number(FrameTransforms, "transforms")
 
-    def fast() -> bytes:
-        return b"".join(pb.field_bytes(outer, pb.timestamp(stamp, t) + frames + pb.planar_pose(tr, rot, a, b, c))
-                        for t, a, b, c in zip(ns.tolist(), x.tolist(), y.tolist(), h.tolist(), strict=True))
+    def fast() -> list[bytes]:
+        pose = tuple(pb.planar_poses(ms._TF_TRANSLATION, ms._TF_ROTATION, x[k], y[k], h[k]) for k in range(2))
 
-    def slow() -> bytes:
-        msg = FrameTransforms()
-        for t, a, b, c in zip(ns.tolist(), x.tolist(), y.tolist(), h.tolist(), strict=True):
-            f = msg.transforms.add(parent_frame_id="map", child_frame_id="base_link")
-            f.timestamp.FromNanoseconds(t)
-            f.translation.x, f.translation.y = a, b
-            f.rotation.z, f.rotation.w = math.sin(0.5 * c), math.cos(0.5 * c)
-        return msg.SerializeToString()
+        def transforms(idx: np.ndarray, stamp: np.ndarray) -> np.ndarray:
+            cols = []
+            for frames, p in zip(ms._TF_FRAMES, pose, strict=True):
+                cols += [ms._const(idx.size, bytes((ms._TRANSFORMS << 3 | 2,
+                                                    stamp.shape[1] + len(frames) + ms._POSE_LEN))),
+                         stamp, ms._const(idx.size, frames), p[idx]]
+            return np.hstack(cols)
+
+        return ms._stamped_rows(ms._TF_STAMP, ns, transforms)
+
+    def slow() -> list[bytes]:
+        out = []
+        for i, t in enumerate(ns.tolist()):
+            msg = FrameTransforms()
+            for k, child in enumerate(("base_link", "truth")):
+                f = msg.transforms.add(parent_frame_id="map", child_frame_id=child)
+                f.timestamp.FromNanoseconds(t)
+                f.translation.x, f.translation.y = float(x[k, i]), float(y[k, i])
+                f.rotation.z, f.rotation.w = math.sin(0.5 * h[k, i]), math.cos(0.5 * h[k, i])
+            out.append(msg.SerializeToString())
+        return out
 
     return fast, slow, FrameTransforms
 
 
-def _fix_cases(n: int = 50) -> tuple[Callable[[], list[bytes]], Callable[[], list[bytes]], type[Message]]:
-    ns = (T0 + np.arange(n) * 100_000_000).tolist()
-    field = pb.field_number(LocationFix, "timestamp")
-
-    def fast() -> list[bytes]:
-        return [pb.timestamp(field, t) for t in ns]
-
-    def slow() -> list[bytes]:
-        out = []
-        for t in ns:
-            msg = LocationFix()
-            msg.timestamp.FromNanoseconds(t)
-            out.append(msg.SerializeToString())
-        return out
-
-    return fast, slow, LocationFix
-
-
-CASES = {"path_500_poses": _path_cases, "ring_line_361_points": _line_cases, "tf_50_frames": _tf_cases,
-         "location_fix_50_stamps": _fix_cases}
+CASES = {"path_500_poses": _path_cases, "ring_line_361_points": _line_cases, "tf_block_512_steps": _tf_cases}
 
 
 def _decode(cls: type[Message], data: bytes | list[bytes]) -> list[Message]:

@@ -5,7 +5,10 @@ The pure-Python protobuf API builds one object per element, which for a 361-poin
 standard wire format directly (field numbers are read from the official descriptors, so they
 cannot drift, except those of ``foxglove.Vector3``/``Point3``/``Quaternion`` and
 ``google.protobuf.Timestamp``, fixed for good); the tests decode every message with the official
-classes.
+classes. ``python bench/bench_pb.py`` (part of ``make bench``) checks that both give
+equal messages and times them: a 500-pose path 12x, a block's 512 ``/tf`` messages 8.6x and a
+361-point ring line 13-73x faster than protobuf's classes (a shared 2-core machine; the ratios
+go to ``bench.json`` as ``pb_speedup_*``).
 
 Project messages (schemas embedded in the MCAP, so Foxglove, Rerun and ``mcap_protobuf``
 decode them without any generated code):
