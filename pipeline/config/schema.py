@@ -302,7 +302,7 @@ _GROUPS: dict[str, Any] = {
 }
 
 
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
 
 
 #: Folders :func:`claim_dir` created in this process, in order.

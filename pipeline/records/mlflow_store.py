@@ -751,7 +751,7 @@ def _spawn(msg: dict[str, Any], folder: Path, timeout_s: float, wait_s: float,
     with (folder / HELPER_LOG).open("ab") as err:
         proc = subprocess.Popen(
             [sys.executable, "-m", "pipeline.records.mlflow_store", "helper"], stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE, stderr=err, cwd=Path(__file__).resolve().parents[1], start_new_session=True,
+            stdout=subprocess.PIPE, stderr=err, cwd=Path(__file__).resolve().parents[2], start_new_session=True,
             env={**os.environ, **QUIET_ENV})
     assert proc.stdin is not None
     proc.stdin.write((json.dumps(msg) + "\n").encode())
@@ -931,7 +931,7 @@ def _ui(args: list[str]) -> int:
     parser.add_argument("--port", type=int, default=5000)
     opts, overrides = parser.parse_known_args(args)
     register()
-    conf = Path(__file__).resolve().parents[1] / "conf"
+    conf = Path(__file__).resolve().parents[2] / "conf"
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides)
     uri = str(cfg.tracking.uri)

@@ -11,7 +11,7 @@ from typing import Any
 
 __all__ = ["PROJECT_ROOT", "git_info", "package_versions"]
 
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
 
 #: Packages whose versions shape a run's numbers and files.
 VERSION_PACKAGES = (
