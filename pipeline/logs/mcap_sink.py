@@ -46,7 +46,6 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +68,15 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from mcan.drive import Drive
 from mcan.tracker import TrackResult
 from pipeline.logs import pb
-from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status, heading_deg, wraps_edge
+from pipeline.logs.records import (
+    RunMeta,
+    Snapshot,
+    StepBlock,
+    error_status,
+    heading_deg,
+    lonlat_transformer,
+    wraps_edge,
+)
 
 __all__ = ["FRAMES", "JSON_SCHEMAS", "MOTION_HZ", "TOPICS", "McapSink", "decode_activity_block", "decode_step_block",
            "motion_every"]
@@ -493,19 +500,7 @@ def _step_block(b: StepBlock, ns: np.ndarray, n_scales: int) -> bytes:
 
 def _lonlat_transformer(crs: str | None) -> Any:
     """A pyproj transformer from ``crs`` to WGS 84 longitude/latitude, or ``None``."""
-    if not crs:
-        return None
-    try:
-        from pyproj import CRS, Transformer
-        from pyproj.exceptions import CRSError
-    except ImportError:  # pragma: no cover - pyproj comes with osmnx
-        warnings.warn("logs: pyproj is not installed; no /location topics", stacklevel=2)
-        return None
-    try:
-        return Transformer.from_crs(CRS.from_user_input(crs), "EPSG:4326", always_xy=True)
-    except CRSError as exc:
-        warnings.warn(f"logs: CRS {crs!r} not understood ({exc}); no /location topics", stacklevel=2)
-        return None
+    return lonlat_transformer(crs, without="no /location topics")
 
 
 def decode_activity_block(msg: Message) -> list[tuple[int, list[tuple[int, int, np.ndarray]], np.ndarray]]:

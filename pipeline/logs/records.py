@@ -8,6 +8,7 @@ import json
 import math
 import time
 import uuid
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -335,3 +336,18 @@ def error_status(error: BaseException | None, result: TrackResult | None) -> dic
     if isinstance(failed_step, int) and not isinstance(failed_step, bool):
         out["failed_step"] = str(failed_step)
     return out
+
+
+def lonlat_transformer(crs: str | None, *, without: str) -> Any:
+    """A pyproj transformer from ``crs`` to WGS 84 longitude, latitude, or ``None`` (no CRS, or one
+    pyproj does not understand: a warning says so, ending with ``without``, what the log then lacks)."""
+    if not crs:
+        return None
+    from pyproj import CRS, Transformer
+    from pyproj.exceptions import CRSError
+
+    try:
+        return Transformer.from_crs(CRS.from_user_input(crs), "EPSG:4326", always_xy=True)
+    except CRSError as exc:
+        warnings.warn(f"logs: CRS {crs!r} not understood ({exc}); {without}", stacklevel=3)
+        return None

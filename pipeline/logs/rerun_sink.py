@@ -64,7 +64,6 @@ import json
 import math
 import tempfile
 import time
-import warnings
 from pathlib import Path
 from typing import Any, Literal
 
@@ -77,7 +76,7 @@ from mcan.drive import Drive
 from mcan.tracker import TrackResult
 from pipeline.logs import rerun_columns as rc
 from pipeline.logs import rerun_live
-from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status, heading_deg
+from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status, heading_deg, lonlat_transformer
 
 __all__ = ["COLORS", "FLIP", "PLOTS", "RERUN_VERSION", "SERIES", "THEME_BACKGROUNDS", "RerunSink", "blueprint",
            "check_rerun_version", "contrast_ratio", "grid", "run_document", "torus_pieces"]
@@ -241,25 +240,15 @@ def grid(extent: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndar
 
 
 @functools.lru_cache(maxsize=16)
-def lonlat_transformer(crs: str | None) -> Any:
-    """A pyproj transformer from ``crs`` to WGS 84 longitude, latitude, or ``None`` (no CRS, or
-    one pyproj does not understand: a warning says so)."""
-    if not crs:
-        return None
-    from pyproj import CRS, Transformer
-    from pyproj.exceptions import CRSError
-
-    try:
-        return Transformer.from_crs(CRS.from_user_input(crs), "EPSG:4326", always_xy=True)
-    except CRSError as exc:
-        warnings.warn(f"logs: CRS {crs!r} not understood ({exc}); the .rrd has no map view", stacklevel=2)
-        return None
+def _lonlat(crs: str | None) -> Any:
+    """:func:`pipeline.logs.records.lonlat_transformer` for the ``.rrd``."""
+    return lonlat_transformer(crs, without="the .rrd has no map view")
 
 
 def _layout_key(meta: RunMeta) -> tuple[Any, ...]:
     """What the default layout depends on (the same for every drive of a model, with or without a CRS)."""
     return (meta.model, meta.settings.snapshots, meta.size, tuple(meta.scales), round(_range(meta), 12),
-            lonlat_transformer(meta.crs) is not None)
+            _lonlat(meta.crs) is not None)
 
 
 _LAYOUTS: dict[tuple[Any, ...], bytes] = {}
@@ -289,7 +278,7 @@ def blueprint(meta: RunMeta) -> rrb.Blueprint:
     """Default layout: the trajectory in metres (and, for a drive with a CRS, on a map), the
     time series, the run and its events; at the ``full`` level the sheets and the ring too."""
     traj: rrb.Container | rrb.View = rrb.Spatial2DView(origin="/world", name="trajectory (m), north up")
-    if lonlat_transformer(meta.crs) is not None:
+    if _lonlat(meta.crs) is not None:
         traj = rrb.Horizontal(traj, rrb.MapView(origin="/geo", name="map (OpenStreetMap)",
                                                 background=rrb.MapProvider.OpenStreetMap))
     text = rrb.Horizontal(rrb.TextDocumentView(origin="/run", name="run"),
@@ -373,7 +362,7 @@ class RerunSink:
         rec.log("/world/view/truth/path", rr.LineStrips2D([np.column_stack((tx, ty)).astype(np.float32)],
                                                          colors=[COLORS["truth"]], radii=[-3.0], draw_order=10.0),
                 static=True)
-        self._to_lonlat = lonlat_transformer(meta.crs)
+        self._to_lonlat = _lonlat(meta.crs)
         if self._to_lonlat is not None:
             lon, lat = self._to_lonlat.transform(drive.x, drive.y)
             rec.log("/geo/truth/path", rr.GeoLineStrings(lat_lon=[np.column_stack((lat, lon))],
