@@ -42,6 +42,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from mcan.errors import ConfigError
 from pipeline.config.schema import ComputeConf, Config
+from pipeline.errors import STOP_SIGNALS
 
 __all__ = [
     "BACKENDS",
@@ -321,7 +322,7 @@ class _StopRequest:
 
     def __enter__(self) -> _StopRequest:
         if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._on_signal) for s in _STOP_SIGNALS}
+            self._previous = {s: signal.signal(s, self._on_signal) for s in STOP_SIGNALS}
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -354,8 +355,6 @@ class _StopRequest:
 class _StopNow(Exception):
     """A second stop signal: end the map at once."""
 
-
-_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def _map_local(n: int, fn: Callable[[C, T], R], context: C, tasks: list[T], order: list[int],

@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import signal
+
+#: The signals that stop a run: Ctrl-C and SIGTERM, handled alike (files finished, status
+#: ``interrupted``).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
 
 class StageError(RuntimeError):
     """A stage cannot run: missing inputs, bad data location; the message names what and where."""

@@ -62,8 +62,8 @@ from mcan.errors import ConfigError, MCANError
 from pipeline.config.schema import Config
 from pipeline.errors import StageError, Terminated
 from pipeline.logs import pb
-from pipeline.logs.mcap_sink import JSON_SCHEMAS, _lonlat_transformer, _protobuf_schema
-from pipeline.logs.records import TIME_KEYS, heading_deg
+from pipeline.logs.mcap_sink import JSON_SCHEMAS, protobuf_schema
+from pipeline.logs.records import TIME_KEYS, heading_deg, lonlat_transformer
 
 __all__ = ["DEFAULT_PORT", "LiveServer", "load_source", "main", "replay"]
 
@@ -175,9 +175,9 @@ class LiveServer:
         except RuntimeError as exc:  # FoxgloveError: the port is taken or not ours
             raise ConfigError(f"--port {port}: cannot serve on {host}:{port} ({exc})") from None
         crs = drive.meta.get("crs")
-        self.to_lonlat = _lonlat_transformer(str(crs)) if crs else None
+        self.to_lonlat = lonlat_transformer(str(crs), without="no /location topics") if crs else None
         self.ch: dict[str, foxglove.Channel] = {}
-        schemas = {m: _protobuf_schema(m) for m in (FrameTransforms, PoseInFrame, PosesInFrame, LocationFix)}
+        schemas = {m: protobuf_schema(m) for m in (FrameTransforms, PoseInFrame, PosesInFrame, LocationFix)}
         for topic, msg in (("/tf", FrameTransforms), ("/pose/estimate", PoseInFrame), ("/pose/truth", PoseInFrame),
                            ("/path/estimate", PosesInFrame), ("/path/truth", PosesInFrame)):
             self._channel(topic, schemas[msg])

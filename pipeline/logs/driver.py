@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from mcan.drive import Drive, wrap_angle
 from mcan.tracker import ActivityRecord, Tracker, TrackResult
+from pipeline.errors import STOP_SIGNALS
 from pipeline.logs.records import Event, RunMeta, Sink, Snapshot, StepBlock, build_meta
 from pipeline.logs.settings import BLOCK_STEPS, FLUSH_SECONDS, LogSettings
 from pipeline.logs.writer import SinkThread, switch_interval
@@ -36,7 +37,6 @@ __all__ = ["MCAP_NAME", "RRD_NAME", "signals_deferred", "take_snapshot", "track_
 TAIL_STEPS = 128
 MCAP_NAME = "run.mcap"
 RRD_NAME = "run.rrd"
-_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 @contextlib.contextmanager
@@ -55,7 +55,7 @@ def signals_deferred() -> Iterator[None]:
     def hold(signum: int, frame: FrameType | None) -> None:
         caught.append((signum, frame))
 
-    previous = {s: signal.signal(s, hold) for s in _SIGNALS}
+    previous = {s: signal.signal(s, hold) for s in STOP_SIGNALS}
     try:
         yield
     finally:

@@ -79,7 +79,7 @@ from pipeline.logs.records import (
 )
 
 __all__ = ["FRAMES", "JSON_SCHEMAS", "MOTION_HZ", "TOPICS", "McapSink", "decode_activity_block", "decode_step_block",
-           "motion_every"]
+           "motion_every", "protobuf_schema"]
 
 _COMPRESSION = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}
 #: Topics of every level, the extra ones of ``full`` (``{k}`` = sheet) and the map fixes.
@@ -207,7 +207,7 @@ class McapSink:
         w = foxglove.open_mcap(self.path, allow_overwrite=True, context=self._context,
                                writer_options=MCAPWriteOptions(compression=_COMPRESSION[self.compression], profile=""))
         self._writer = w
-        pb_sid = {m: _protobuf_schema(m) for m in (
+        pb_sid = {m: protobuf_schema(m) for m in (
             pb.StepBlockMsg, FrameTransforms, PosesInFrame, LocationFix, RawImage, pb.ActivityBlock, SceneUpdate)}
         self._channel("/steps", pb_sid[pb.StepBlockMsg], {"frame_id": "map", "rate": "one message per block"})
         self._channel("/tf", pb_sid[FrameTransforms])
@@ -462,7 +462,7 @@ def _stamped_rows(number: int, ns: np.ndarray, build: Any) -> list[bytes]:
     return out
 
 
-def _protobuf_schema(message: type[Message]) -> foxglove.Schema:
+def protobuf_schema(message: type[Message]) -> foxglove.Schema:
     """The MCAP schema of a protobuf message class (its file descriptor set, as Foxglove and
     ``mcap_protobuf`` read it)."""
     return foxglove.Schema(name=message.DESCRIPTOR.full_name, encoding=SchemaEncoding.Protobuf,
