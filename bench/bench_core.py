@@ -27,6 +27,7 @@ from llvmlite import ir
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from mcan.calibration import compensate_xy
 from mcan.errors import ConfigError, NetworkCollapseError
 from mcan.io import load_kitti_drive
 from mcan.metrics import paper_ate_per_m
@@ -191,7 +192,7 @@ PHASES = ("ring", "ring_decoding", "sheet_update", "sheet_decoding", "bookkeepin
 
 @numba.njit(cache=True)
 def _timed_steps(v, w, ring_x, ring_bb, ring_kr, ring_kc, ring_gamma, ring_phi, ring_iters, ring_work,
-                 ring_tab_d, ring_tab_c, sheets, bbs, kern, gamma, phi, iters, work, tab_d, tab_c,
+                 ring_tab_d, ring_tab_c, sheets, bbs, kern, gamma, phi, iters, work, tab_d, tab_c, cross, cross_step,
                  scales, dec, dec0, wraps, origin, out_x, out_y, cyc):  # pragma: no cover
     """The step of :func:`mcan.tracker._run_steps` (no snapshots, no collapse checks) with the
     cycle counter read between its phases: ``cyc[t]`` = cycles of each of :data:`PHASES`."""
@@ -217,8 +218,9 @@ def _timed_steps(v, w, ring_x, ring_bb, ring_kr, ring_kc, ring_gamma, ring_phi, 
                 k = j
                 break
         d = v[t] / scales[k]
-        cx = _compensate(d * math.cos(heading), tab_d, tab_c) / iters
-        cy = _compensate(d * math.sin(heading), tab_d, tab_c) / iters
+        cx, cy = compensate_xy(d * math.cos(heading), d * math.sin(heading), tab_d, tab_c, cross, cross_step)
+        cx /= iters
+        cy /= iters
         for _ in range(iters):
             sheet_iterate_local(sheets[k], bbs[k], cx, cy, gamma, phi, kern, kern, work)
         c4 = _cycles()
@@ -271,7 +273,7 @@ def phase_breakdown(name: str, d, repeats: int = 5) -> dict[str, float]:
         step_s = min(step_s, cpu_s(lambda: tr.run(d.v, d.w)))
     tr.reset(**start)
     ref = tr.run(d.v, d.w)
-    (ring_d, ring_c), (sheet_d, sheet_c) = tr._tables
+    (ring_d, ring_c), (sheet_d, sheet_c, cross, cross_step) = tr._tables
     cyc = np.zeros((d.n_steps, len(PHASES)), np.uint64)
     total = np.zeros(len(PHASES))
     for _ in range(repeats):
@@ -279,8 +281,8 @@ def phase_breakdown(name: str, d, repeats: int = 5) -> dict[str, float]:
         x, y = np.empty(d.n_steps), np.empty(d.n_steps)
         _timed_steps(d.v, d.w, tr._ring, tr._ring_bb, tr._ring_kr, tr._ring_kc, cfg.ring.gamma, cfg.ring.phi,
                      cfg.ring.iterations, tr._ring_work, ring_d, ring_c, tr._sheets, tr._bbs, tr._kern,
-                     cfg.sheet.gamma, cfg.sheet.phi, cfg.sheet.iterations, tr._work, sheet_d, sheet_c,
-                     tr._scales, tr._dec, tr._dec0, tr._wraps, tr._origin, x, y, cyc)
+                     cfg.sheet.gamma, cfg.sheet.phi, cfg.sheet.iterations, tr._work, sheet_d, sheet_c, cross,
+                     cross_step, tr._scales, tr._dec, tr._dec0, tr._wraps, tr._origin, x, y, cyc)
         if not (np.array_equal(x, ref.x[1:]) and np.array_equal(y, ref.y[1:])):
             raise RuntimeError(f"phase replay of {name} differs from Tracker.run")
         per_step = cyc.sum(axis=1).astype(np.float64)

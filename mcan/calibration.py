@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -30,7 +31,8 @@ from mcan.params import NetworkParams
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["MIN_GAIN", "REST_TOLERANCE", "GainTable", "check_gain", "check_network", "measure_gain", "settled_bump"]
+__all__ = ["MIN_GAIN", "REST_TOLERANCE", "GainTable", "check_gain", "check_network", "command_grid", "compensate",
+           "compensate_xy", "measure_cross", "measure_gain", "settled_bump"]
 
 #: Smallest motion gain ``g(c) / c`` of a usable network: below it the bump barely moves.
 MIN_GAIN = 0.1
@@ -51,11 +53,18 @@ class GainTable:
     valid:
         ``False`` when the network does not move monotonically at all (e.g. ``gamma == 0``);
         the inverse is then the identity.
+    cross, cross_step:
+        Sheets only (:func:`measure_cross`): ``cross[i, j]`` is the displacement along one axis
+        for commands ``(i, j) * cross_step`` (this axis, the other one) over ``g(i * cross_step)``,
+        the displacement without motion along the other axis. ``1 x 1`` (no correction) for a
+        ring or a table without the measurement.
     """
 
     command: FloatArray
     displacement: FloatArray
     valid: bool
+    cross: FloatArray = field(default_factory=lambda: np.ones((1, 1)))
+    cross_step: float = 0.0
 
     @property
     def max_displacement(self) -> float:
@@ -74,6 +83,55 @@ class GainTable:
         if not self.valid:
             return d.copy()
         return np.asarray(np.sign(d) * np.interp(np.abs(d), self.displacement, self.command))
+
+    def inverse_xy(self, dx: float, dy: float) -> tuple[float, float]:
+        """Commands ``(cx, cy)`` moving a sheet's bump by ``(dx, dy)`` neurons in one step.
+
+        Each axis is inverted with :meth:`inverse`, then corrected for the motion along the
+        other axis: ``c_x = g^-1(d_x / cross(c_x0, c_y0))`` with the first commands ``c_x0``,
+        ``c_y0`` (bilinear in :attr:`cross`, clamped at its edge), and the same for ``y`` with
+        the axes swapped. The same arithmetic as the tracker's compiled step.
+        """
+        return compensate_xy(float(dx), float(dy), self.displacement if self.valid else np.zeros(1),
+                             self.command if self.valid else np.zeros(1), self.cross, self.cross_step)
+
+
+@numba.njit(cache=True)
+def compensate(d: float, tab_d: FloatArray, tab_c: FloatArray) -> float:
+    """Command (neurons/step, signed) giving displacement ``d`` by the table ``tab_d -> tab_c``
+    (linear interpolation, clipped at the end; the identity for a table of size 1)."""
+    if tab_d.size < 2:
+        return d
+    mag = np.interp(abs(d), tab_d, tab_c)
+    return mag if d >= 0 else -mag
+
+
+@numba.njit(cache=True)
+def _bilinear(table: FloatArray, u: float, v: float) -> float:
+    """``table`` at fractional indices ``(u, v)`` (bilinear, clamped at the edge)."""
+    last = table.shape[0] - 1
+    u = min(max(u, 0.0), float(last))
+    v = min(max(v, 0.0), float(last))
+    i = min(int(u), last - 1)
+    j = min(int(v), last - 1)
+    fu = u - i
+    fv = v - j
+    return ((1.0 - fu) * ((1.0 - fv) * table[i, j] + fv * table[i, j + 1])
+            + fu * ((1.0 - fv) * table[i + 1, j] + fv * table[i + 1, j + 1]))
+
+
+@numba.njit(cache=True)
+def compensate_xy(dx: float, dy: float, tab_d: FloatArray, tab_c: FloatArray, cross: FloatArray,
+                  cross_step: float) -> tuple[float, float]:
+    """Commands ``(cx, cy)`` (neurons/step) moving a sheet's bump by ``(dx, dy)`` (see :meth:`GainTable.inverse_xy`)."""
+    cx = compensate(dx, tab_d, tab_c)
+    cy = compensate(dy, tab_d, tab_c)
+    if cross.shape[0] < 2 or tab_d.size < 2:
+        return cx, cy
+    ax = abs(cx) / cross_step
+    ay = abs(cy) / cross_step
+    return (compensate(dx / _bilinear(cross, ax, ay), tab_d, tab_c),
+            compensate(dy / _bilinear(cross, ay, ax), tab_d, tab_c))
 
 
 @functools.lru_cache(maxsize=64)
@@ -183,6 +241,82 @@ def check_gain(table: GainTable, params: NetworkParams, *, ring: bool) -> None:
         )
 
 
+def command_grid(max_command: float, n_commands: int, fine_to: float, fine_step: float) -> FloatArray:
+    """Commands of a gain table (neurons/step): ``n_commands`` evenly spaced in ``[0, max_command]``,
+    and every ``fine_step`` in ``[0, fine_to]`` (where most steps land), merged and sorted."""
+    coarse = np.linspace(0.0, max_command, n_commands)
+    top = min(fine_to, max_command)
+    if top <= 0.0 or fine_step <= 0.0:
+        return coarse
+    fine = np.linspace(0.0, top, max(2, math.ceil(top / fine_step) + 1))
+    grid = np.union1d(coarse, fine)
+    # drop coarse points closer than a quarter fine step to a fine one (they add no information)
+    keep = np.concatenate(([True], np.diff(grid) > 0.25 * min(fine_step, max_command / max(n_commands - 1, 1))))
+    return np.asarray(grid[keep])
+
+
+@numba.njit(cache=True)
+def _steady_displacement(x: FloatArray, bb: NDArray[np.int64], cx: float, cy: float, iters: int, gamma: float,
+                         phi: float, kr: FloatArray, k: FloatArray, work: FloatArray, warmup_steps: int,
+                         steps: int, slope: bool = True) -> tuple[float, float]:
+    """Steady displacement per step (neurons; columns, rows) of the bump ``x`` driven with ``(cx, cy)`` neurons/step.
+
+    ``x`` and its support box ``bb`` are updated in place (``cy`` must be 0 for a ring). After
+    ``warmup_steps`` the unwrapped decoded position along each axis is fitted by a straight
+    line over ``steps`` steps; the slopes are the displacements per step. The decoded position
+    ripples with the bump's sub-neuron phase (the bump's shape and the circular mean depend on
+    it, period one neuron); a least-squares slope over several whole periods averages that
+    ripple out, where the mean over a few steps keeps the bias of the phases it happened to
+    cover. With ``slope=False`` the displacement is the mean over the ``steps`` steps instead
+    (for a bump driven from rest for a few steps, whose motion is not yet steady). ``nan`` if
+    the bump collapses or spreads over a whole axis.
+    """
+    n_rows, size = x.shape
+    two_d = cy != 0.0
+    pos_x = _decode_axis_window(x, bb, 1)
+    pos_y = _decode_axis_window(x, bb, 0) if two_d else 0.0
+    track_x = 0.0
+    track_y = 0.0
+    warm_x = 0.0  # the tracks at the end of the warm-up
+    warm_y = 0.0
+    # running sums of the least-squares fits of the tracks against the step index
+    s_t = 0.0
+    s_tt = 0.0
+    s_x = 0.0
+    s_tx = 0.0
+    s_y = 0.0
+    s_ty = 0.0
+    for step in range(warmup_steps + steps):
+        for _ in range(iters):
+            if not sheet_iterate_local(x, bb, cx / iters, cy / iters, gamma, phi, kr, k, work):
+                return math.nan, math.nan
+        if bb[3] >= size or (two_d and bb[1] >= n_rows):  # spread over a whole axis: not a bump
+            return math.nan, math.nan
+        new = _decode_axis_window(x, bb, 1)
+        track_x += cx + (new - pos_x - cx + size / 2) % size - size / 2  # unwrapped around the command
+        pos_x = new
+        if two_d:
+            new = _decode_axis_window(x, bb, 0)
+            track_y += cy + (new - pos_y - cy + n_rows / 2) % n_rows - n_rows / 2
+            pos_y = new
+        t = float(step - warmup_steps)
+        if t < 0.0:
+            warm_x = track_x
+            warm_y = track_y
+        else:
+            s_t += t
+            s_tt += t * t
+            s_x += track_x
+            s_tx += t * track_x
+            s_y += track_y
+            s_ty += t * track_y
+    if not slope:
+        return (track_x - warm_x) / steps, (track_y - warm_y) / steps
+    n = float(steps)
+    den = n * s_tt - s_t * s_t
+    return (n * s_tx - s_t * s_x) / den, (n * s_ty - s_t * s_y) / den
+
+
 @functools.lru_cache(maxsize=64)
 def measure_gain(
     params: NetworkParams,
@@ -191,16 +325,32 @@ def measure_gain(
     size: int,
     max_command: float,
     n_commands: int = 49,
-    warmup_steps: int = 6,
-    measure_steps: int = 12,
+    fine_to: float = 0.0,
+    fine_step: float = 0.02,
+    first_warmup_steps: int = 200,
+    warmup_steps: int = 20,
+    measure_steps: int = 40,
+    travel: float = 6.0,
+    coarse_warmup_steps: int = 6,
+    coarse_measure_steps: int = 12,
 ) -> GainTable:
-    """Measure the steady displacement per step for commands in ``[0, max_command]``.
+    """Measure the steady displacement per step ``g(c)`` for commands ``c`` in ``[0, max_command]``.
 
-    For each command ``c`` the settled bump is driven with ``c`` neurons per step (split over
-    ``params.iterations`` iterations, as in the tracker) along the column axis; after
-    ``warmup_steps`` the decoded displacement is averaged over ``measure_steps`` steps (each
+    The commands are ``n_commands`` evenly spaced ones plus one every ``fine_step`` up to
+    ``fine_to`` (:func:`command_grid`): the tracker inverts the table by linear interpolation,
+    whose error is about ``g'' h^2 / 8`` for spacing ``h``, and a multiscale tracker's steps
+    nearly all ask for at most one neuron per step. The settled bump is driven along the column
+    axis with each command in increasing order, ``c`` neurons per step (split over
+    ``params.iterations`` iterations, as in the tracker), continuing from the bump the previous
+    command left; the displacement is the slope of its decoded position after a warm-up
+    (:func:`_steady_displacement`, over at least ``measure_steps`` steps and ``travel`` neurons).
+    A moving bump's shape takes on the order of a hundred steps to settle (its support grows as
+    it moves, and the gain with it, by a few 1e-4), hence ``first_warmup_steps`` from rest and
+    ``warmup_steps`` from the neighbouring command. Commands beyond ``fine_to`` (fast turns and
+    the largest sheet's fast steps, which come one at a time in a drive) are measured from the
+    settled bump at rest instead: ``coarse_warmup_steps``, then ``coarse_measure_steps``. Each
     step's decoded motion is unwrapped around the command, so a ring's table can reach half the
-    ring). The table is cut where the displacement stops increasing or the bump collapses.
+    ring. The table is cut where the displacement stops increasing or the bump collapses.
 
     Cached per argument set (the tables are read-only).
 
@@ -214,6 +364,8 @@ def measure_gain(
         Number of neurons per axis.
     max_command:
         Largest commanded shift (neurons per step).
+    fine_to, fine_step:
+        Range ``[0, fine_to]`` measured every ``fine_step`` neurons per step (0: no fine part).
     """
     shape = (1, size) if ring else (size, size)
     k = excitation_kernel(params.excitation_radius)
@@ -223,34 +375,26 @@ def measure_gain(
         base = settled_bump(params, shape, ring=ring)
     except NetworkCollapseError:
         return GainTable(np.zeros(1), np.zeros(1), False)
-    commands = np.linspace(0.0, max_command, n_commands)
-    disp = np.full(n_commands, np.nan)
-    iters = params.iterations
-    for i, c in enumerate(commands):
-        x = base.copy()
-        bb = bbox_of(x)
-        pos = _decode_axis_window(x, bb, 1)
-        travelled = 0.0
-        ok = True
-        for step in range(warmup_steps + measure_steps):
-            for _ in range(iters):
-                if not sheet_iterate_local(x, bb, c / iters, 0.0, params.gamma, params.phi, kr, k, work):
-                    ok = False
-                    break
-            if not ok or bb[3] >= size:  # collapsed, or spread over the whole axis: not a bump
-                ok = False
-                break
-            new = _decode_axis_window(x, bb, 1)
-            delta = c + (new - pos - c + size / 2) % size - size / 2  # unwrapped around the command
-            pos = new
-            if step >= warmup_steps:
-                travelled += delta
-        if not ok:
+    commands = command_grid(max_command, n_commands, fine_to, fine_step)
+    disp = np.full(commands.size, np.nan)
+    disp[0] = 0.0
+    x = base.copy()
+    bb = bbox_of(x)
+    for i in range(1, commands.size):
+        c = float(commands[i])
+        if c <= fine_to:  # steady motion, continuing from the previous command's bump
+            warm, steps = first_warmup_steps if i == 1 else warmup_steps, max(measure_steps, math.ceil(travel / c))
+        else:  # beyond the fine range (fast turns, fast sheets: single steps in a drive): from rest
+            x[...] = base
+            bb[:] = bbox_of(base)
+            warm, steps = coarse_warmup_steps, coarse_measure_steps
+        disp[i] = _steady_displacement(x, bb, c, 0.0, params.iterations, params.gamma, params.phi, kr, k, work,
+                                       warm, steps, c <= fine_to)[0]
+        if not math.isfinite(disp[i]):
             break
-        disp[i] = travelled / measure_steps
     # strictly increasing prefix
     n_ok = 1
-    while n_ok < n_commands and np.isfinite(disp[n_ok]) and disp[n_ok] > disp[n_ok - 1] + 1e-9:
+    while n_ok < commands.size and np.isfinite(disp[n_ok]) and disp[n_ok] > disp[n_ok - 1] + 1e-9:
         n_ok += 1
     if n_ok < 3:
         return GainTable(commands[:1], np.zeros(1), False)
@@ -260,3 +404,61 @@ def measure_gain(
     for arr in (c, d):
         arr.setflags(write=False)
     return GainTable(c, d, True)
+
+
+@functools.lru_cache(maxsize=64)
+def measure_cross(
+    params: NetworkParams,
+    *,
+    size: int,
+    max_command: float,
+    fine_to: float,
+    n_steps: int = 12,
+    first_warmup_steps: int = 200,
+    warmup_steps: int = 20,
+    measure_steps: int = 40,
+    travel: float = 6.0,
+) -> GainTable:
+    """The sheet's gain table with its cross-axis correction (:attr:`GainTable.cross`).
+
+    A bump moving along both axes does not move along either as it does alone: the bilinear
+    shift along one axis smooths the bump across it, which changes the motion along the other
+    axis (by up to about 2e-3 of it for the shipped sheet). For commands ``a = i h``, ``b = j h``
+    (``h = fine_to / n_steps``) the settled bump is driven with ``(a, b)`` neurons per step
+    (for each ``i`` the ``j >= i`` in increasing order, continuing from the previous bump, warm-ups
+    and slope fits as in :func:`measure_gain`), giving ``cross[i, j] = g_x(a, b) / g(a)`` and, by
+    the symmetry of the square sheet, ``cross[j, i] = g_y(a, b) / g(b)``, with ``g`` the
+    one-axis table of :func:`measure_gain` with ``max_command`` and ``fine_to`` (``cross[i, 0] = 1``).
+    For ``i = 0`` the command along the first axis is ``h / 4`` instead of 0 (the ratio needs a
+    motion).
+
+    Cached per argument set.
+    """
+    base_table = measure_gain(params, ring=False, size=size, max_command=max_command, fine_to=fine_to)
+    if not base_table.valid or base_table.command[-1] < fine_to:
+        return base_table
+    h = fine_to / n_steps
+    k = excitation_kernel(params.excitation_radius)
+    work = np.zeros((4, size, size))
+    base = settled_bump(params, (size, size))
+    cross = np.ones((n_steps + 1, n_steps + 1))
+
+    def g(c: float) -> float:
+        return float(np.interp(c, base_table.command, base_table.displacement))
+
+    for i in range(n_steps + 1):
+        a = i * h if i else 0.25 * h
+        x = base.copy()
+        bb = bbox_of(x)
+        for j in range(max(i, 1), n_steps + 1):
+            b = j * h
+            gx, gy = _steady_displacement(x, bb, a, b, params.iterations, params.gamma, params.phi, k, k, work,
+                                          first_warmup_steps if j == max(i, 1) else warmup_steps,
+                                          max(measure_steps, math.ceil(travel / a)))
+            if not (math.isfinite(gx) and math.isfinite(gy)):
+                return base_table  # the bump does not survive the diagonal motion: no correction
+            cross[i, j] = gx / g(a)
+            if i:
+                cross[j, i] = gy / g(b)
+    cross.setflags(write=False)
+    return GainTable(base_table.command, base_table.displacement, True, cross, h)

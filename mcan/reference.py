@@ -28,7 +28,6 @@ def run_reference(tracker: Tracker, v: ArrayLike, w: ArrayLike) -> TrackResult:
     va, wa = tracker.check_input(v, w, what="reference tracker input")
     cfg = tracker.config
     ring_inv = tracker.ring_gain.inverse if cfg.compensate_gain else np.asarray
-    sheet_inv = tracker.sheet_gain.inverse if cfg.compensate_gain else np.asarray
     n, n_ring = cfg.size, cfg.ring_neurons
     scales = np.asarray(cfg.scales)
     sheets = tracker.sheet_activity
@@ -51,8 +50,12 @@ def run_reference(tracker: Tracker, v: ArrayLike, w: ArrayLike) -> TrackResult:
         speed = abs(va[t])
         k = int(np.searchsorted(scales, speed, side="left")) if speed <= scales[-1] else scales.size - 1
         d = va[t] / scales[k]
-        cx = float(sheet_inv(d * math.cos(heading))) / cfg.sheet.iterations
-        cy = float(sheet_inv(d * math.sin(heading))) / cfg.sheet.iterations
+        if cfg.compensate_gain:
+            cx, cy = tracker.sheet_gain.inverse_xy(d * math.cos(heading), d * math.sin(heading))
+        else:
+            cx, cy = d * math.cos(heading), d * math.sin(heading)
+        cx /= cfg.sheet.iterations
+        cy /= cfg.sheet.iterations
         for _ in range(cfg.sheet.iterations):
             sheets[k] = sheet_iterate_full(sheets[k], cx, cy, cfg.sheet)
         for axis in range(2):

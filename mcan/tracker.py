@@ -38,7 +38,15 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mcan.calibration import GainTable, check_network, measure_gain, settled_bump
+from mcan.calibration import (
+    GainTable,
+    check_network,
+    compensate,
+    compensate_xy,
+    measure_cross,
+    measure_gain,
+    settled_bump,
+)
 from mcan.drive import validate_velocities
 from mcan.errors import ConfigError, NetworkCollapseError, TrajectoryError
 from mcan.network import _decode_axis_window, bbox_of, excitation_kernel, sheet_iterate_local
@@ -58,6 +66,10 @@ __all__ = ["ActivityRecord", "InputRangeError", "Pose", "RecordedRun", "TrackRes
 #: tuned sets and how they were produced).
 DEFAULT_SHEET = NetworkParams(activation_radius=4, excitation_radius=2, gamma=0.5, phi=2e-3, iterations=2)
 DEFAULT_RING = NetworkParams(activation_radius=4, excitation_radius=3, gamma=3.0, phi=5e-3, iterations=2)
+#: Shifts (neurons/step) up to which the sheets' and the ring's gain tables are measured finely
+#: (every 0.02 neurons/step, :func:`mcan.calibration.measure_gain`).
+FINE_SHEET_SHIFT = 2.0
+FINE_RING_SHIFT = 4.0
 
 
 @dataclass(frozen=True)
@@ -274,12 +286,8 @@ class RecordedRun:
 # --------------------------------------------------------------------------------------------
 # compiled step
 # --------------------------------------------------------------------------------------------
-@numba.njit(cache=True)
-def _compensate(d: float, tab_d: FloatArray, tab_c: FloatArray) -> float:
-    if tab_d.size < 2:
-        return d
-    mag = np.interp(abs(d), tab_d, tab_c)
-    return mag if d >= 0 else -mag
+#: One-axis gain compensation (:func:`mcan.calibration.compensate`), used by the ring.
+_compensate = compensate
 
 
 @numba.njit(cache=True)
@@ -324,7 +332,7 @@ def _run_steps(
     ring_tab_d: FloatArray, ring_tab_c: FloatArray,
     sheets: FloatArray, bbs: NDArray[np.int64], kern: FloatArray,
     gamma: float, phi: float, iters: int, work: FloatArray,
-    tab_d: FloatArray, tab_c: FloatArray,
+    tab_d: FloatArray, tab_c: FloatArray, cross: FloatArray, cross_step: float,
     scales: FloatArray, dec: FloatArray, dec0: FloatArray, wraps: NDArray[np.int64],
     origin: FloatArray,
     out_x: FloatArray, out_y: FloatArray, out_h: FloatArray,
@@ -362,8 +370,9 @@ def _run_steps(
                 break
         # 3. move the selected sheet along the decoded heading (backwards when v < 0)
         d = v[t] / scales[k]
-        cx = _compensate(d * math.cos(heading), tab_d, tab_c) / iters
-        cy = _compensate(d * math.sin(heading), tab_d, tab_c) / iters
+        cx, cy = compensate_xy(d * math.cos(heading), d * math.sin(heading), tab_d, tab_c, cross, cross_step)
+        cx /= iters
+        cy /= iters
         sheet = sheets[k]
         bb = bbs[k]
         for _ in range(iters):
@@ -579,11 +588,13 @@ class Tracker(TrackerBase):
         self._ring_work = np.zeros((4, 1, cfg.ring_neurons))
         self.sheet_gain, self.ring_gain = self._measure_networks()
         self.speed_limit, self.turn_limit, self.envelope_note = self._envelope()
-        # (displacement, command) tables handed to the compiled step; size 1 means no compensation
-        self._tables = tuple(
-            (g.displacement, g.command) if cfg.compensate_gain else (np.zeros(1), np.zeros(1))
-            for g in (self.ring_gain, self.sheet_gain)
-        )
+        # (displacement, command) tables handed to the compiled step, and the sheets' cross-axis
+        # correction (cross, cross_step); size 1 means no compensation
+        no = (np.zeros(1), np.zeros(1))
+        sg = self.sheet_gain
+        self._tables = ((self.ring_gain.displacement, self.ring_gain.command) if cfg.compensate_gain else no,
+                        (sg.displacement, sg.command, sg.cross, sg.cross_step) if cfg.compensate_gain
+                        else (*no, np.ones((1, 1)), 0.0))
         self._sheet_base = settled_bump(cfg.sheet, (n, n), iterations=cfg.settle_iterations)
         self._sheet_base_bb = bbox_of(self._sheet_base)
         self._sheet_base_dec = np.array([_decode_axis_window(self._sheet_base, self._sheet_base_bb, 1),
@@ -600,11 +611,15 @@ class Tracker(TrackerBase):
         """Check both networks (:func:`~mcan.calibration.check_network`) and measure their gain."""
         cfg = self.config
         n_ring = cfg.ring_neurons
-        sheet_gain = measure_gain(cfg.sheet, ring=False, size=cfg.size, max_command=3.0 * cfg.max_sheet_shift)
+        # measured every 0.02 neurons/step where nearly all steps land, with the cross-axis
+        # correction there (a sheet that is not the largest moves at most one neuron per step)
+        sheet_gain = measure_cross(cfg.sheet, size=cfg.size, max_command=3.0 * cfg.max_sheet_shift,
+                                   fine_to=min(cfg.max_sheet_shift, FINE_SHEET_SHIFT))
         # each iteration's share of the command stays below half the ring (no aliasing)
         ring_cap = cfg.ring.iterations * (n_ring / 2 - 1e-6)
         ring_gain = measure_gain(cfg.ring, ring=True, size=n_ring, n_commands=97,
-                                 max_command=min(3.0 * cfg.max_turn * n_ring / (2 * math.pi), ring_cap))
+                                 max_command=min(3.0 * cfg.max_turn * n_ring / (2 * math.pi), ring_cap),
+                                 fine_to=FINE_RING_SHIFT)
         check_network(cfg.sheet, ring=False, size=cfg.size, gain=sheet_gain)
         check_network(cfg.ring, ring=True, size=n_ring, gain=ring_gain)
         return sheet_gain, ring_gain
