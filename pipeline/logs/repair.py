@@ -149,26 +149,46 @@ def _readable(path: Path) -> tuple[list[object], str, int] | None:
     return records, compression, lost
 
 
+@dataclass(frozen=True)
+class _McapScan:
+    """An MCAP file read once: whether it is complete and, if not, what :func:`_readable` keeps."""
+
+    complete: bool
+    found: tuple[list[object], str, int] | None
+
+    def last_step(self) -> int | None:
+        """The last step of the step blocks the file holds whole (``None``: none, or complete)."""
+        if self.found is None:
+            return None
+        records = self.found[0]
+        channels = {r.id: r for r in records if isinstance(r, Channel)}
+        steps_ch = next((c.id for c in channels.values() if c.topic == "/steps"), None)
+        return _last_step([r for r in records if isinstance(r, Message)], steps_ch)
+
+
+def _scan_mcap(path: Path) -> _McapScan:
+    if mcap_complete(path):
+        return _McapScan(True, None)
+    return _McapScan(False, _readable(path))
+
+
 def mcap_last_step(path: Path) -> int | None:
     """The last step of the step blocks a truncated MCAP file holds whole (``None``: none)."""
-    found = _readable(path)
-    if found is None:
-        return None
-    records = found[0]
-    channels = {r.id: r for r in records if isinstance(r, Channel)}
-    steps_ch = next((c.id for c in channels.values() if c.topic == "/steps"), None)
-    return _last_step([r for r in records if isinstance(r, Message)], steps_ch)
+    return _McapScan(False, _readable(path)).last_step()
 
 
-def repair_mcap(path: Path, until: int | None = None) -> Repaired:
+def repair_mcap(path: Path, until: int | None = None, *, scan: _McapScan | None = None) -> Repaired:
     """Rewrite a truncated MCAP file with a summary and a ``cut short`` status.
 
     ``until``: keep nothing after this step (the step the drive's ``.rrd`` ends at, so that both
-    files of a drive end at the same step).
+    files of a drive end at the same step). ``scan``: the file as :func:`_scan_mcap` read it
+    (read here when not given).
     """
-    if mcap_complete(path):
+    if scan is None:
+        scan = _scan_mcap(path)
+    if scan.complete:
         return Repaired(path, "complete", None, "has its summary")
-    found = _readable(path)
+    found = scan.found
     if found is None:
         return _set_aside(path, "no MCAP header" if path.stat().st_size else "0 bytes")
     records, compression, lost = found
@@ -291,44 +311,68 @@ def _cut_rrd(path: Path, until: int, tmp_dir: Path) -> list[Path]:
 
 def _salvage_rrd(path: Path, tmp_dir: Path) -> Path:
     """A readable copy of a ``.rrd`` whose last frame was cut half-way (``rerun rrd filter
-    --continue-on-error`` keeps every whole frame); ``path`` itself when it reads as it is."""
+    --continue-on-error`` keeps every whole frame); ``path`` itself when nothing comes out."""
+    salvaged = tmp_dir / f"{path.stem}.salvaged.rrd"
+    subprocess.run([rerun_cli(), "rrd", "filter", "--continue-on-error", str(path), "-o", str(salvaged)],
+                   capture_output=True, text=True, check=False)
+    return salvaged if salvaged.is_file() and salvaged.stat().st_size else path
+
+
+@dataclass(frozen=True)
+class _RrdScan:
+    """A ``.rrd`` read once: complete, or the readable copy (:func:`_salvage_rrd`, in the scan's
+    folder) with its :func:`_rrd_contents`, or why nothing can be read."""
+
+    complete: bool
+    source: Path | None = None
+    contents: tuple[str, str, int | None, int | None, str] | None = None
+    unreadable: str = ""
+
+    def last_step(self) -> int | None:
+        """The last step of the last whole block (``None``: none, complete or unreadable)."""
+        return self.contents[2] if self.contents is not None else None
+
+
+def _scan_rrd(path: Path, tmp_dir: Path) -> _RrdScan:
+    """Read ``path`` once; a salvaged copy is written into ``tmp_dir`` (it must outlive the scan's use)."""
+    if not path.stat().st_size:
+        return _RrdScan(False, unreadable="0 bytes")
+    if rrd_complete(path):
+        return _RrdScan(True)
     try:
-        _rrd_contents(path)
-        return path
+        contents = _rrd_contents(path)
+        return _RrdScan(False, path, contents)
     except RuntimeError:
-        salvaged = tmp_dir / "salvaged.rrd"
-        subprocess.run([rerun_cli(), "rrd", "filter", "--continue-on-error", str(path), "-o", str(salvaged)],
-                       capture_output=True, text=True, check=False)
-        return salvaged if salvaged.is_file() and salvaged.stat().st_size else path
+        source = _salvage_rrd(path, tmp_dir)
+    try:
+        return _RrdScan(False, source, _rrd_contents(source))
+    except RuntimeError as exc:  # rerun's reader: "file too small to be an RRD", a bad first frame
+        return _RrdScan(False, source, unreadable=f"no recording can be read ({exc})")
 
 
 def rrd_last_step(path: Path) -> int | None:
     """The last step a truncated ``.rrd`` holds (``None``: none, or no recording can be read)."""
-    if not path.stat().st_size:
-        return None
     with tempfile.TemporaryDirectory(dir=path.parent) as tmp_dir:
-        try:
-            return _rrd_contents(_salvage_rrd(path, Path(tmp_dir)))[2]
-        except RuntimeError:
-            return None
+        scan = _scan_rrd(path, Path(tmp_dir))
+        return None if scan.complete else scan.last_step()
 
 
-def repair_rrd(path: Path, until: int | None = None) -> Repaired:
+def repair_rrd(path: Path, until: int | None = None, *, scan: _RrdScan | None = None) -> Repaired:
     """Complete a truncated ``.rrd`` and mark it ``cut short``.
 
-    ``until``: keep nothing after this step (the step the drive's ``.mcap`` ends at).
+    ``until``: keep nothing after this step (the step the drive's ``.mcap`` ends at). ``scan``:
+    the file as :func:`_scan_rrd` read it (read here when not given).
     """
-    if not path.stat().st_size:
-        return _set_aside(path, "0 bytes")
-    if rrd_complete(path):
-        return Repaired(path, "complete", None, "passes rerun rrd verify")
     with tempfile.TemporaryDirectory(dir=path.parent) as tmp_dir:
-        source = _salvage_rrd(path, Path(tmp_dir))
-        try:
-            app, rec_id, read_to, any_row, text = _rrd_contents(source)
-        except RuntimeError as exc:  # rerun's reader: "file too small to be an RRD", a bad first frame
-            reason = f"no recording can be read ({exc})"
+        if scan is None:
+            scan = _scan_rrd(path, Path(tmp_dir))
+        if scan.complete:
+            return Repaired(path, "complete", None, "passes rerun rrd verify")
+        source = scan.source or path
+        if scan.contents is None:
+            reason = scan.unreadable
         else:
+            app, rec_id, read_to, any_row, text = scan.contents
             last = until if until is not None and read_to is not None and until < read_to else read_to
             parts = [source] if last == any_row else _cut_rrd(source, last or 0, Path(tmp_dir))
             status = _status_rrd(app, rec_id, last or 0, text, Path(tmp_dir))
@@ -410,21 +454,34 @@ def repair_run(folder: Path) -> list[Repaired]:
     if not folder.is_dir():
         raise StageError(f"logs repair: {folder} is not a folder")
     killed = _killed_runs(folder)  # before touching a file: a run that still runs is refused
-    ends = _common_ends(folder)
-    done = [repair_mcap(path, ends.get(path.parent)) for path in sorted(folder.rglob("*.mcap"))]
-    done += [repair_rrd(path, ends.get(path.parent)) for path in sorted(folder.rglob("*.rrd"))]
+    done = []
+    for mcap_files, rrd_files in _by_drive(folder):  # each file is read once
+        with tempfile.TemporaryDirectory(dir=(mcap_files or rrd_files)[0].parent) as tmp_dir:
+            mcaps = {p: _scan_mcap(p) for p in mcap_files}
+            rrds = {p: _scan_rrd(p, Path(tmp_dir)) for p in rrd_files}
+            until = _common_end(mcaps, rrds)
+            done += [repair_mcap(p, until, scan=scan) for p, scan in mcaps.items()]
+            done += [repair_rrd(p, until, scan=scan) for p, scan in rrds.items()]
+    done.sort(key=lambda r: (r.path.suffix != ".mcap", r.path))  # every .mcap, then every .rrd
     return done + [_close_status(run, status) for run, status in killed]
 
 
-def _common_ends(folder: Path) -> dict[Path, int]:
-    """Per drive folder whose ``.mcap`` and ``.rrd`` both need a repair: the last step both hold
-    (each is cut there, so the two files of a drive end at the same step)."""
-    ends = {}
-    for mcap in sorted(folder.rglob("*.mcap")):
-        rrd = mcap.with_suffix(".rrd")
-        if not rrd.is_file() or mcap_complete(mcap) or rrd_complete(rrd):
+def _by_drive(folder: Path) -> list[tuple[list[Path], list[Path]]]:
+    """The ``.mcap`` and ``.rrd`` files under ``folder``, grouped by the folder that holds them."""
+    groups: dict[Path, tuple[list[Path], list[Path]]] = {}
+    for path in sorted([*folder.rglob("*.mcap"), *folder.rglob("*.rrd")]):
+        groups.setdefault(path.parent, ([], []))[path.suffix == ".rrd"].append(path)
+    return list(groups.values())
+
+
+def _common_end(mcaps: dict[Path, _McapScan], rrds: dict[Path, _RrdScan]) -> int | None:
+    """When a drive's ``.mcap`` and ``.rrd`` (``run.mcap``, ``run.rrd``) both need a repair: the
+    last step both hold (each is cut there, so the two files of a drive end at the same step)."""
+    for path, mcap in mcaps.items():
+        rrd = rrds.get(path.with_suffix(".rrd"))
+        if rrd is None or mcap.complete or rrd.complete:
             continue
-        a, b = mcap_last_step(mcap), rrd_last_step(rrd)
+        a, b = mcap.last_step(), rrd.last_step()
         if a is not None and b is not None:
-            ends[mcap.parent] = min(a, b)
-    return ends
+            return min(a, b)
+    return None
