@@ -242,17 +242,15 @@ def check_gain(table: GainTable, params: NetworkParams, *, ring: bool) -> None:
 
 
 def command_grid(max_command: float, n_commands: int, fine_to: float, fine_step: float) -> FloatArray:
-    """Commands of a gain table (neurons/step): ``n_commands`` evenly spaced in ``[0, max_command]``,
-    and every ``fine_step`` in ``[0, fine_to]`` (where most steps land), merged and sorted."""
+    """Commands of a gain table (neurons/step), increasing: ``[0, fine_to]`` evenly at most every
+    ``fine_step`` (where most steps land), then those of ``n_commands`` evenly spaced in
+    ``[0, max_command]`` that lie beyond."""
     coarse = np.linspace(0.0, max_command, n_commands)
     top = min(fine_to, max_command)
     if top <= 0.0 or fine_step <= 0.0:
         return coarse
     fine = np.linspace(0.0, top, max(2, math.ceil(top / fine_step) + 1))
-    grid = np.union1d(coarse, fine)
-    # drop coarse points closer than a quarter fine step to a fine one (they add no information)
-    keep = np.concatenate(([True], np.diff(grid) > 0.25 * min(fine_step, max_command / max(n_commands - 1, 1))))
-    return np.asarray(grid[keep])
+    return np.concatenate((fine, coarse[coarse > top + 0.25 * fine_step]))
 
 
 @numba.njit(cache=True)
