@@ -325,10 +325,10 @@ def measure_gain(
     n_commands: int = 49,
     fine_to: float = 0.0,
     fine_step: float = 0.02,
-    first_warmup_steps: int = 200,
-    warmup_steps: int = 20,
-    measure_steps: int = 40,
-    travel: float = 6.0,
+    first_warmup_steps: int = 100,
+    warmup_steps: int = 10,
+    measure_steps: int = 20,
+    travel: float = 3.0,
     coarse_warmup_steps: int = 6,
     coarse_measure_steps: int = 12,
 ) -> GainTable:
@@ -411,17 +411,17 @@ def measure_cross(
     size: int,
     max_command: float,
     fine_to: float,
-    n_steps: int = 12,
-    first_warmup_steps: int = 200,
-    warmup_steps: int = 20,
-    measure_steps: int = 40,
-    travel: float = 6.0,
+    n_steps: int = 8,
+    first_warmup_steps: int = 100,
+    warmup_steps: int = 10,
+    measure_steps: int = 20,
+    travel: float = 3.0,
 ) -> GainTable:
     """The sheet's gain table with its cross-axis correction (:attr:`GainTable.cross`).
 
     A bump moving along both axes does not move along either as it does alone: the bilinear
     shift along one axis smooths the bump across it, which changes the motion along the other
-    axis (by up to about 2e-3 of it for the shipped sheet). For commands ``a = i h``, ``b = j h``
+    axis (by up to about 3e-3 of it for the shipped sheet). For commands ``a = i h``, ``b = j h``
     (``h = fine_to / n_steps``) the settled bump is driven with ``(a, b)`` neurons per step
     (for each ``i`` the ``j >= i`` in increasing order, continuing from the previous bump, warm-ups
     and slope fits as in :func:`measure_gain`), giving ``cross[i, j] = g_x(a, b) / g(a)`` and, by

@@ -63,7 +63,7 @@ def test_the_cross_axis_correction_is_measured_and_is_needed(shipped: Tracker) -
     """Moving along both axes changes the motion along each (the measured ratio departs from 1 by
     more than 1e-3 somewhere), and motion along one axis alone is left as the one-axis table has it."""
     g = shipped.sheet_gain
-    assert g.cross.shape == (13, 13) and g.cross_step == pytest.approx(1.25 / 12)
+    assert g.cross.shape == (9, 9) and g.cross_step == pytest.approx(1.25 / 8)
     assert np.all(g.cross[:, 0] == 1.0)
     assert np.abs(g.cross - 1).max() > 1e-3 and np.abs(g.cross - 1).max() < 1e-2
     cx, cy = g.inverse_xy(0.3, 0.0)
