@@ -42,7 +42,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from mcan.errors import ConfigError
 from pipeline.config.schema import ComputeConf, Config
-from pipeline.errors import STOP_SIGNALS
+from pipeline.errors import STOP_SIGNALS, deferred_in_callback, stop_exception
 
 __all__ = [
     "BACKENDS",
@@ -262,11 +262,11 @@ def _worker_init(parent: int) -> None:
 
 def _on_worker_signal(signum: int, frame: FrameType | None) -> None:
     first = not _WORKER["stop"]
+    if first and _WORKER["busy"] and deferred_in_callback(signum, frame):
+        return  # no exception can leave the compiler's callback: the signal comes again
     _WORKER["stop"] = True
     if first and _WORKER["busy"]:
-        from pipeline.errors import Interrupted, Terminated
-
-        raise Terminated("terminated (SIGTERM)") if signum == signal.SIGTERM else Interrupted("interrupted")
+        raise stop_exception(signum)
 
 
 def _indexed(fn: Callable[[C, T], R], context: C, i: int, task: T) -> tuple[int, R | _Stopped]:

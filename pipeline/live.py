@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import sys
 import threading
 import time
@@ -60,7 +59,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcan.drive import Drive, wrap_angle
 from mcan.errors import ConfigError, MCANError
 from pipeline.config.schema import Config
-from pipeline.errors import StageError, Terminated
+from pipeline.errors import StageError, Terminated, install_stop_handlers
 from pipeline.logs import pb
 from pipeline.logs.mcap_sink import JSON_SCHEMAS, protobuf_schema
 from pipeline.logs.records import TIME_KEYS, heading_deg, lonlat_transformer
@@ -352,14 +351,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return p.parse_intermixed_args(argv)  # overrides before or after the options
 
 
-def _on_sigterm(signum: int, frame: Any) -> None:
-    raise Terminated("terminated (SIGTERM)")
-
-
 def main(argv: Sequence[str] | None = None) -> None:
     """Exit codes: 2 a user error (one line), 130 Ctrl-C, 143 SIGTERM."""
     args = parse_args(argv)
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    install_stop_handlers()
     try:
         _serve(args)
     except KeyboardInterrupt as exc:

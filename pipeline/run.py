@@ -15,7 +15,6 @@ import logging
 import math
 import os
 import shutil
-import signal
 import sys
 import time
 from collections.abc import Callable
@@ -34,7 +33,7 @@ from pipeline.config.networks import network_conf
 from pipeline.config.overrides import check_overrides
 from pipeline.config.schema import Config, register, to_object
 from pipeline.config.validate import STAGES, check_config
-from pipeline.errors import Interrupted, RunFailed, StageError, Terminated
+from pipeline.errors import Interrupted, RunFailed, StageError, Terminated, install_stop_handlers
 from pipeline.records import mlflow_store
 from pipeline.records.files import OUTPUT_ERRNOS, output_error, write_json_atomic, write_text_atomic
 from pipeline.records.logfile import to_log_file
@@ -232,10 +231,6 @@ def main(cfg: DictConfig) -> float | None:
     return objective
 
 
-def _on_sigterm(signum: int, frame: Any) -> None:
-    raise Terminated("terminated (SIGTERM)")
-
-
 def cli(argv: list[str] | None = None) -> None:
     """``python -m pipeline``: the Hydra entry point with the house exit codes.
 
@@ -253,7 +248,7 @@ def cli(argv: list[str] | None = None) -> None:
         raise SystemExit(2) from None
     sys.argv = [sys.argv[0], *args]
     multirun = any(a in ("-m", "--multirun") for a in args)
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    install_stop_handlers()
     logging.raiseExceptions = False  # a log line that cannot be written (full disk) prints no traceback
     _hold_stderr()
     try:
