@@ -72,6 +72,7 @@ def _sweep(tmp: Path, *extra: str) -> tuple[subprocess.CompletedProcess[str], Pa
     return out, sweep
 
 
+@pytest.mark.slow  # about 100 s; Ray against one process stays in the fast set (generate, below)
 def test_track_on_ray_matches_one_process(tmp_path: Path, cluster: str) -> None:
     local = run(cfg_of(*TINY, "compute.n_jobs=1"), tmp_path / "local")
     on_ray = run(cfg_of(*TINY, "compute=ray", f"compute.address={cluster}", "stages=[track,score]",

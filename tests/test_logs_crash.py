@@ -238,7 +238,9 @@ def _stop_a_run_with_two_workers(tmp: Path, sig: signal.Signals, to_group: bool)
     return proc, err, run_dir
 
 
-@pytest.mark.parametrize(("sig", "to_group", "code"), [(signal.SIGINT, True, 130), (signal.SIGTERM, False, 143)])
+@pytest.mark.parametrize(("sig", "to_group", "code"), [
+    pytest.param(signal.SIGINT, True, 130, marks=pytest.mark.slow),  # about 40 s each; SIGTERM in the fast set
+    (signal.SIGTERM, False, 143)])
 def test_a_stopped_run_with_several_workers_finishes_every_file(tmp_path: Path, sig: signal.Signals, to_group: bool,
                                                                code: int) -> None:
     proc, err, run_dir = _stop_a_run_with_two_workers(tmp_path, sig, to_group)

@@ -288,6 +288,7 @@ def test_a_killed_process_leaves_a_killed_run(tmp_path: Path) -> None:
     assert run.info.status == "KILLED" and "without reporting" in run.data.tags["error"]
 
 
+@pytest.mark.slow  # about 65 s; test_a_killed_process_leaves_a_killed_run covers the killed state
 def test_a_run_whose_processes_are_both_gone_is_killed_by_the_next_run(tmp_path: Path) -> None:
     uri = store(tmp_path / "mlflow.db")
     proc = _start_pipeline(tmp_path, *SLOW_RUN, f"tracking.uri={uri}", f"hydra.run.dir={tmp_path / 'run'}",
@@ -322,6 +323,7 @@ def test_a_run_whose_processes_are_both_gone_is_killed_by_the_next_run(tmp_path:
 # --- sweeps -----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # about 75 s (a sweep); a run's MLflow record is in the fast set
 def test_a_sweep_is_a_parent_run_with_one_child_per_job(tmp_path: Path) -> None:
     uri = store(tmp_path / "mlflow.db")
     sweep = tmp_path / "sweep"

@@ -115,6 +115,7 @@ def test_a_user_error_is_two_plain_lines_exit_2_and_on_record(tmp_path: Path) ->
     assert full.returncode != 0 and "Traceback" in full.stderr
 
 
+@pytest.mark.slow  # about 75 s (two whole runs at once)
 def test_two_runs_started_together_get_two_folders(tmp_path: Path) -> None:
     """Both ask for the same folder name (as two runs in the same second do); each gets its own."""
     base = tmp_path / "runs" / "same"
@@ -133,7 +134,8 @@ def test_two_runs_started_together_get_two_folders(tmp_path: Path) -> None:
     assert all(status_of(Path(f))["status"] == "ok" for f in folders)
 
 
-@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+@pytest.mark.parametrize(("sig", "code"), [pytest.param(signal.SIGINT, 130, marks=pytest.mark.slow),  # as SIGTERM
+                                         (signal.SIGTERM, 143)])
 def test_a_signal_during_track_is_on_record(tmp_path: Path, sig: signal.Signals, code: int) -> None:
     run_dir = tmp_path / "run"
     proc = subprocess.Popen([*PIPELINE, "data.n_drives=2", "data.length_km=4", "progress=false", "tracking=off",
@@ -157,6 +159,7 @@ def test_a_signal_during_track_is_on_record(tmp_path: Path, sig: signal.Signals,
     assert not (run_dir / "metrics.csv").exists()
 
 
+@pytest.mark.slow  # about 65 s; a failing trial is in the fast set (test_commands)
 def test_a_grid_sweep_with_a_failing_job_goes_on_and_records_it(tmp_path: Path) -> None:
     sweep = tmp_path / "sweep"
     tiny = [o for o in TINY if not o.startswith("model.trackers.single")]
@@ -259,6 +262,7 @@ def test_an_interrupted_tune_resumes_to_the_same_result(tmp_path: Path) -> None:
     assert bad.returncode == 2 and "not a run folder" in bad.stderr
 
 
+@pytest.mark.slow  # about 40 s; resuming itself stays in the fast set (the interrupted tune)
 def test_resume_refuses_a_run_that_is_running_or_finished(tmp_path: Path) -> None:
     import psutil
 
