@@ -20,6 +20,8 @@ from rerun.chunk import RrdReader  # noqa: E402
 
 from pipeline.logs.rerun_sink import (  # noqa: E402
     COLORS,
+    MAP_VIEW_PIXELS,
+    MERCATOR_M_PER_PIXEL,
     PIECES,
     PLOTS,
     RERUN_VERSION,
@@ -410,6 +412,12 @@ def test_map_view_for_a_drive_with_a_crs(tracker: Tracker, drive: Drive, tmp_pat
         np.testing.assert_allclose(shown[0][0], [elat[0], elon[0]], rtol=0, atol=1e-7)
     views = layout_views(reader)
     assert {("Map", "/geo"), ("2D", "/world")} <= {(c, o) for c, o, *_ in views}  # the map beside the metric view
+    zooms = [v[-1][0] for chunk in reader.stream(store=reader.blueprints()[0])
+             for k, v in chunk.to_record_batch().to_pydict().items() if k.endswith("MapZoom:zoom") and v[-1]]
+    assert len(zooms) == 1
+    span_px = np.ptp(np.concatenate((drive.x, drive.y)).reshape(2, -1), axis=1).max() / (
+        MERCATOR_M_PER_PIXEL * np.cos(np.radians(lat[0])) / 2.0 ** zooms[0])
+    assert 0.5 * MAP_VIEW_PIXELS < span_px < MAP_VIEW_PIXELS  # the whole drive fills most of the map view
 
 
 def test_torus_pieces_lie_inside_the_sheet() -> None:

@@ -79,7 +79,7 @@ from pipeline.logs import rerun_live
 from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status, heading_deg, lonlat_transformer
 
 __all__ = ["COLORS", "FLIP", "PLOTS", "RERUN_VERSION", "SERIES", "THEME_BACKGROUNDS", "RerunSink", "blueprint",
-           "check_rerun_version", "contrast_ratio", "grid", "run_document", "torus_pieces"]
+           "check_rerun_version", "contrast_ratio", "grid", "map_zoom", "run_document", "torus_pieces"]
 
 #: The rerun-sdk version the recordings are written with (pinned in pyproject.toml).
 RERUN_VERSION = "0.41.0"
@@ -139,7 +139,9 @@ def contrast_ratio(a: Any, b: Any) -> float:
 _PATH_STYLE = tuple((c.component_descriptor(), c.component_batch.as_arrow_array()) for c in
                     rr.LineStrips2D.columns(colors=[COLORS["estimate"]], radii=[-1.5], draw_order=[20.0]))
 _GEO_PATH_STYLE = tuple((c.component_descriptor(), c.component_batch.as_arrow_array()) for c in
-                        rr.GeoLineStrings.columns(colors=[COLORS["estimate"]], radii=[-2.0]))
+                        rr.GeoLineStrings.columns(colors=[COLORS["estimate"]], radii=[-4.5]))
+# The map view has no draw order and draws /geo/truth after /geo/estimate: the truth is the
+# thinner line there, so the estimate shows around it.
 
 
 def _style(style: tuple[tuple[rr.ComponentDescriptor, Any], ...], rows: int) -> list[rr.ComponentColumn]:
@@ -245,23 +247,38 @@ def _lonlat(crs: str | None) -> Any:
     return lonlat_transformer(crs, without="the .rrd has no map view")
 
 
-def _layout_key(meta: RunMeta) -> tuple[Any, ...]:
-    """What the default layout depends on (the same for every drive of a model, with or without a CRS)."""
+def _layout_key(meta: RunMeta, zoom: float | None) -> tuple[Any, ...]:
+    """What the default layout depends on (the same for every drive of a model and map zoom)."""
     return (meta.model, meta.settings.snapshots, meta.size, tuple(meta.scales), round(_range(meta), 12),
-            _lonlat(meta.crs) is not None)
+            _lonlat(meta.crs) is not None, zoom)
+
+
+#: Metres per pixel of a Web Mercator map at zoom 0 on the equator (256-pixel tiles).
+MERCATOR_M_PER_PIXEL = 156543.03392
+#: Pixels the map view's shorter side is taken to have in the default layout (a quarter of a
+#: 1600 x 1000 window, less its title).
+MAP_VIEW_PIXELS = 330.0
+
+
+def map_zoom(span_m: float, lat_deg: float, pixels: float = MAP_VIEW_PIXELS) -> float:
+    """Web Mercator zoom level at which a drive whose larger side is ``span_m`` metres, at
+    latitude ``lat_deg``, fits ``pixels`` pixels with a margin (one decimal, 1 to 19)."""
+    needed = 1.3 * max(span_m, 50.0) / pixels  # metres per pixel
+    z = math.log2(MERCATOR_M_PER_PIXEL * math.cos(math.radians(lat_deg)) / needed)
+    return round(min(max(z, 1.0), 19.0), 1)
 
 
 _LAYOUTS: dict[tuple[Any, ...], bytes] = {}
 
 
-def layout_file(meta: RunMeta) -> bytes:
+def layout_file(meta: RunMeta, zoom: float | None = None) -> bytes:
     """The default layout of ``meta``'s model as the bytes of a ``.rbl`` blueprint file, built
-    once per process and model (:func:`_layout_key`)."""
-    key = _layout_key(meta)
+    once per process, model and map ``zoom`` (:func:`_layout_key`)."""
+    key = _layout_key(meta, zoom)
     if key not in _LAYOUTS:
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "layout.rbl"
-            blueprint(meta).save(application_id(meta.model), path)
+            blueprint(meta, zoom).save(application_id(meta.model), path)
             _LAYOUTS[key] = path.read_bytes()
     return _LAYOUTS[key]
 
@@ -274,12 +291,13 @@ def _plots() -> list[rrb.TimeSeriesView]:
                                name=title, plot_legend=legend) for entity, title, *_ in PLOTS]
 
 
-def blueprint(meta: RunMeta) -> rrb.Blueprint:
-    """Default layout: the trajectory in metres (and, for a drive with a CRS, on a map), the
-    time series, the run and its events; at the ``full`` level the sheets and the ring too."""
+def blueprint(meta: RunMeta, zoom: float | None = None) -> rrb.Blueprint:
+    """Default layout: the trajectory in metres (and, for a drive with a CRS, on a map at
+    ``zoom``: :func:`map_zoom`), the time series, the run and its events; at the ``full``
+    level the sheets and the ring too."""
     traj: rrb.Container | rrb.View = rrb.Spatial2DView(origin="/world", name="trajectory (m), north up")
     if _lonlat(meta.crs) is not None:
-        traj = rrb.Horizontal(traj, rrb.MapView(origin="/geo", name="map (OpenStreetMap)",
+        traj = rrb.Horizontal(traj, rrb.MapView(origin="/geo", name="map (OpenStreetMap)", zoom=zoom,
                                                 background=rrb.MapProvider.OpenStreetMap))
     text = rrb.Horizontal(rrb.TextDocumentView(origin="/run", name="run"),
                           rrb.TextLogView(origin="/events", name="events"))
@@ -352,7 +370,12 @@ class RerunSink:
         rec = rr.RecordingStream(application_id(meta.model), recording_id=meta.recording_id)
         self._rec = rec
         rerun_live.open_sinks(rec, self.path, meta.settings)  # the file; the viewer with logs.live
-        rec.log_file_from_contents(file_path="layout.rbl", file_contents=layout_file(meta))  # the default layout
+        self._to_lonlat = _lonlat(meta.crs)
+        zoom = None
+        if self._to_lonlat is not None and drive.n_steps:
+            lat = float(self._to_lonlat.transform(drive.x[0], drive.y[0])[1])
+            zoom = map_zoom(max(float(np.ptp(drive.x)), float(np.ptp(drive.y))), lat)
+        rec.log_file_from_contents(file_path="layout.rbl", file_contents=layout_file(meta, zoom))  # the default layout
         rec.set_log_time_enabled(False)
         rec.send_recording_name(f"MCAN {meta.model} {meta.drive_name}")
         rec.send_recording_start_time_nanos(int(meta.time_origin_ns))
@@ -362,11 +385,10 @@ class RerunSink:
         rec.log("/world/view/truth/path", rr.LineStrips2D([np.column_stack((tx, ty)).astype(np.float32)],
                                                          colors=[COLORS["truth"]], radii=[-3.0], draw_order=10.0),
                 static=True)
-        self._to_lonlat = _lonlat(meta.crs)
         if self._to_lonlat is not None:
             lon, lat = self._to_lonlat.transform(drive.x, drive.y)
             rec.log("/geo/truth/path", rr.GeoLineStrings(lat_lon=[np.column_stack((lat, lon))],
-                                                         colors=[COLORS["truth"]], radii=[-3.0]), static=True)
+                                                         colors=[COLORS["truth"]], radii=[-2.0]), static=True)
             rec.log("/geo/position", rr.GeoPoints.from_fields(colors=[COLORS["truth"], COLORS["estimate"]],
                                                               radii=[-6.0, -6.0]), static=True)
         for entity, _, _, names, colors in PLOTS:
