@@ -273,7 +273,7 @@ def phase_breakdown(name: str, d, repeats: int = 5) -> dict[str, float]:
         step_s = min(step_s, cpu_s(lambda: tr.run(d.v, d.w)))
     tr.reset(**start)
     ref = tr.run(d.v, d.w)
-    (ring_d, ring_c), (sheet_d, sheet_c, cross, cross_step) = tr._tables
+    (ring_d, ring_c), (sheet_d, sheet_c, cross, cross_step) = tr._ring_table, tr._sheet_table
     cyc = np.zeros((d.n_steps, len(PHASES)), np.uint64)
     total = np.zeros(len(PHASES))
     for _ in range(repeats):

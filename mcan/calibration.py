@@ -116,8 +116,8 @@ def _bilinear(table: FloatArray, u: float, v: float) -> float:
     j = min(int(v), last - 1)
     fu = u - i
     fv = v - j
-    return ((1.0 - fu) * ((1.0 - fv) * table[i, j] + fv * table[i, j + 1])
-            + fu * ((1.0 - fv) * table[i + 1, j] + fv * table[i + 1, j + 1]))
+    return float((1.0 - fu) * ((1.0 - fv) * table[i, j] + fv * table[i, j + 1])
+                 + fu * ((1.0 - fv) * table[i + 1, j] + fv * table[i + 1, j + 1]))
 
 
 @numba.njit(cache=True)
@@ -379,15 +379,15 @@ def measure_gain(
     x = base.copy()
     bb = bbox_of(x)
     for i in range(1, commands.size):
-        c = float(commands[i])
-        if c <= fine_to:  # steady motion, continuing from the previous command's bump
-            warm, steps = first_warmup_steps if i == 1 else warmup_steps, max(measure_steps, math.ceil(travel / c))
+        cmd = float(commands[i])
+        if cmd <= fine_to:  # steady motion, continuing from the previous command's bump
+            warm, steps = first_warmup_steps if i == 1 else warmup_steps, max(measure_steps, math.ceil(travel / cmd))
         else:  # beyond the fine range (fast turns, fast sheets: single steps in a drive): from rest
             x[...] = base
             bb[:] = bbox_of(base)
             warm, steps = coarse_warmup_steps, coarse_measure_steps
-        disp[i] = _steady_displacement(x, bb, c, 0.0, params.iterations, params.gamma, params.phi, kr, k, work,
-                                       warm, steps, c <= fine_to)[0]
+        disp[i] = _steady_displacement(x, bb, cmd, 0.0, params.iterations, params.gamma, params.phi, kr, k, work,
+                                       warm, steps, cmd <= fine_to)[0]
         if not math.isfinite(disp[i]):
             break
     # strictly increasing prefix

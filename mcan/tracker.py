@@ -592,9 +592,11 @@ class Tracker(TrackerBase):
         # correction (cross, cross_step); size 1 means no compensation
         no = (np.zeros(1), np.zeros(1))
         sg = self.sheet_gain
-        self._tables = ((self.ring_gain.displacement, self.ring_gain.command) if cfg.compensate_gain else no,
-                        (sg.displacement, sg.command, sg.cross, sg.cross_step) if cfg.compensate_gain
-                        else (*no, np.ones((1, 1)), 0.0))
+        self._ring_table: tuple[FloatArray, FloatArray] = (
+            (self.ring_gain.displacement, self.ring_gain.command) if cfg.compensate_gain else no)
+        self._sheet_table: tuple[FloatArray, FloatArray, FloatArray, float] = (
+            (sg.displacement, sg.command, sg.cross, sg.cross_step) if cfg.compensate_gain
+            else (*no, np.ones((1, 1)), 0.0))
         self._sheet_base = settled_bump(cfg.sheet, (n, n), iterations=cfg.settle_iterations)
         self._sheet_base_bb = bbox_of(self._sheet_base)
         self._sheet_base_dec = np.array([_decode_axis_window(self._sheet_base, self._sheet_base_bb, 1),
@@ -739,13 +741,14 @@ class Tracker(TrackerBase):
         sl = slice(offset, offset + v.size)
         ring, win, corner, box = self._no_snaps if rec is None else (
             rec.ring[slot:], rec.windows[slot:], rec.corners[slot:], rec.boxes[slot:])
+        sheet_d, sheet_c, cross, cross_step = self._sheet_table
         status, step = _run_steps(
             v, w, self._t,
             self._ring, self._ring_bb, self._ring_kr, self._ring_kc,
             cfg.ring.gamma, cfg.ring.phi, cfg.ring.iterations, self._ring_work,
-            *self._tables[0],
+            *self._ring_table,
             self._sheets, self._bbs, self._kern, cfg.sheet.gamma, cfg.sheet.phi, cfg.sheet.iterations, self._work,
-            *self._tables[1],
+            sheet_d, sheet_c, cross, cross_step,
             self._scales, self._dec, self._dec0, self._wraps, self._origin,
             out["x"][sl], out["y"][sl], out["h"][sl], out["scale"][sl], out["wraps"][sl],
             every, ring, win, corner, box,
