@@ -167,3 +167,40 @@ def test_user_errors_are_one_line(runs: dict[str, Path], tmp_path: Path, capsys:
     assert f"--drive csv/odom: not in run {a}" in err and "helsinki/0" in err
     assert "given twice" in _fails(capsys, a, a, "-o", str(out))
     assert not out.exists() and not list(tmp_path.glob(".x.rrd*"))  # nothing written
+
+
+def test_runs_of_different_lengths_are_compared_on_the_steps_they_share(
+        runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Trial ``a`` again with fewer steps (``data.max_steps``): the recording holds the steps both
+    runs tracked, each estimate as its own run logged it, and a note says what was left out."""
+    short_steps = 25
+    short = tmp_path / "short"
+    done = subprocess.run(
+        [sys.executable, "-m", "pipeline", "data.n_drives=1", "data.length_km=0.6", f"data.max_steps={short_steps}",
+         "data.plot_map=false", "logs=light", "logs.rerun=false", f"network.sheet.gamma={GAMMAS[0]}",
+         f"hydra.run.dir={short}", *QUIET], cwd=ROOT, capture_output=True, text=True, timeout=600, check=False)
+    assert done.returncode == 0, (done.stdout[-2000:], done.stderr[-3000:])
+    out = tmp_path / "cmp.rrd"
+    assert main(["compare", str(runs["a"]), str(short), "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert f"the runs tracked {short_steps} or {STEPS} steps of drive helsinki/0" in printed, printed
+    assert f"compared on the first {short_steps}" in printed
+
+    store = RrdReader(str(out)).stream().collect()
+    truth = np.array(_column(store, "/world/view/truth/position", "Points2D:positions"))[:, 0]
+    assert truth.shape == (short_steps + 1, 2)
+    shown = {}
+    entities = {str(c.entity_path) for c in RrdReader(str(out)).stream()}
+    for run, name in ((runs["a"], "sweep/0"), (short, "short")):  # labels: folder (differing overrides)
+        logged = _mcap_steps(run / "logs" / "multi" / "helsinki__0" / "run.mcap")
+        prefix = f"/world/view/estimate/{rr.escape_entity_path_part(name + ' (')}"
+        (pos,) = [p for p in entities if p.startswith(prefix) and p.endswith("/multi/position")]
+        est = np.array(_column(store, pos, "Points2D:positions"))[:, 0]
+        assert est.shape == (short_steps + 1, 2)
+        # each estimate is its run's own (its MCAP), cut to the shared steps
+        np.testing.assert_allclose(est, np.column_stack((logged["est_x"], logged["est_y"]))[: short_steps + 1],
+                                   atol=1e-3)
+        assert np.hypot(*(est - truth).T)[-1] > 0  # a real estimate, not the truth
+        shown[name] = est
+    # the same parameters on the same drive: the shorter run is the longer one's beginning
+    np.testing.assert_allclose(shown["short"], shown["sweep/0"], atol=1e-9)

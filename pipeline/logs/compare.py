@@ -10,7 +10,8 @@ What is read from each run folder:
 * ``estimates/index.csv`` and the estimates it lists (``estimates/<model>/<dataset>/<drive>.parquet``,
   one row per pose) - written by the track stage of every run, whatever ``logs`` says;
 * the drive file the index names (its poses are the ground truth), cut to the run's
-  ``data.max_steps`` (``config.yaml``), as the score stage does;
+  ``data.max_steps`` (``config.yaml``), as the score stage does; runs that tracked different
+  numbers of its steps are compared on the steps they all hold (a note says so);
 * ``.hydra/overrides.yaml`` (else the ``overrides`` of ``status.json``): the Hydra overrides.
 
 A run is labelled by its folder (a sweep job ``<sweep folder>/<job>``) and the overrides that
@@ -296,35 +297,41 @@ def _estimates(run: Run, rows: pd.DataFrame, truth: NDArray[np.float64]) -> list
 
 def load_estimates(runs: Sequence[Run], drive: str) -> tuple[NDArray[np.float64], list[Estimate], list[str]]:
     """The truth of ``drive`` (local frame: origin at its first pose), every estimate of it, and
-    notes: a model left out (a network collapse leaves no estimate), a truth that is not one."""
+    notes: a model left out (a network collapse leaves no estimate), a truth that is not one,
+    runs that tracked different numbers of its steps (compared on the steps they share)."""
     labels = _labels(runs)
-    truth0: NDArray[np.float64] | None = None
-    origin = np.zeros(2)
-    out, notes = [], []
-    for run, label in zip(runs, labels, strict=True):
-        rows = run.index[run.index.drive.astype(str) == drive]
-        truth, covered, reference = _truth(run, rows)
-        if truth0 is None:
-            truth0, origin = truth, truth[0].copy()
-            if reference != "ground truth":
-                notes.append(f"drive {drive} has no ground truth: the grey path is the {reference}")
-            if covered is not None and not covered.all():
-                notes.append(f"the ground truth covers {int(covered.sum())} of the {covered.size} poses: "
-                             "the errors are left out (NaN, a gap in the plot) elsewhere")
-        elif truth.shape != truth0.shape or not np.allclose(truth, truth0, rtol=0.0, atol=1e-6):
-            steps = f"{len(truth) - 1} steps, not {len(truth0) - 1}" if truth.shape != truth0.shape else \
-                "other poses"
+    rows = [run.index[run.index.drive.astype(str) == drive] for run in runs]
+    truths = [_truth(run, r) for run, r in zip(runs, rows, strict=True)]
+    n = min(len(t) for t, _, _ in truths)  # poses every run holds (data.max_steps may differ)
+    truth0, covered, reference = truths[0][0][:n], truths[0][1], truths[0][2]
+    covered = None if covered is None else covered[:n]
+    origin = truth0[0].copy()
+    notes = []
+    if reference != "ground truth":
+        notes.append(f"drive {drive} has no ground truth: the grey path is the {reference}")
+    if covered is not None and not covered.all():
+        notes.append(f"the ground truth covers {int(covered.sum())} of the {covered.size} poses: "
+                     "the errors are left out (NaN, a gap in the plot) elsewhere")
+    for run, (truth, _, _) in zip(runs[1:], truths[1:], strict=True):
+        if not np.allclose(truth[:n], truth0, rtol=0.0, atol=1e-6):
             raise StageError(f"drive {drive} of run {run.folder} is not the drive of run {runs[0].folder} "
-                             f"({steps}: other data or data.max_steps)")
-        for rec in rows[rows.status != "ok"].itertuples():
+                             "(other poses: other data)")
+    lengths = sorted({len(t) - 1 for t, _, _ in truths})
+    if len(lengths) > 1:
+        notes.append(f"the runs tracked {' or '.join(map(str, lengths))} steps of drive {drive} "
+                     f"(data.max_steps): compared on the first {n - 1}")
+    out = []
+    for run, label, r, (truth, _, _) in zip(runs, labels, rows, truths, strict=True):
+        for rec in r[r.status != "ok"].itertuples():
             notes.append(f"{label}/{rec.model}: no estimate (status {rec.status}, step {rec.failed_step})")
-        for model, est in _estimates(run, rows, truth):
-            err = np.hypot(*(est - truth).T)
+        for model, est in _estimates(run, r, truth):
+            est = est[:n]
+            err = np.hypot(*(est - truth0).T)
             if covered is not None:
                 err = np.where(covered, err, np.nan)
             out.append(Estimate(run=run, run_label=label, model=model, x=est[:, 0] - origin[0],
                                 y=est[:, 1] - origin[1], error=err))
-    if truth0 is None or not out:
+    if not out:
         raise StageError(f"no run has an estimate of drive {drive} (every model's status: "
                          f"{', '.join(notes)})")
     return truth0 - origin, out, notes
