@@ -42,8 +42,7 @@ from pipeline.errors import StageError
 from pipeline.records.files import write_text_atomic
 from pipeline.records.status import STATUS, process_alive, read_status
 
-__all__ = ["Repaired", "mcap_complete", "mcap_last_step", "repair_mcap", "repair_rrd", "repair_run", "rerun_cli",
-           "rrd_complete", "rrd_last_step"]
+__all__ = ["Repaired", "mcap_complete", "repair_mcap", "repair_rrd", "repair_run", "rerun_cli", "rrd_complete"]
 
 CUT_SHORT = "cut short"
 
@@ -170,11 +169,6 @@ def _scan_mcap(path: Path) -> _McapScan:
     if mcap_complete(path):
         return _McapScan(True, None)
     return _McapScan(False, _readable(path))
-
-
-def mcap_last_step(path: Path) -> int | None:
-    """The last step of the step blocks a truncated MCAP file holds whole (``None``: none)."""
-    return _McapScan(False, _readable(path)).last_step()
 
 
 def repair_mcap(path: Path, until: int | None = None, *, scan: _McapScan | None = None) -> Repaired:
@@ -348,13 +342,6 @@ def _scan_rrd(path: Path, tmp_dir: Path) -> _RrdScan:
         return _RrdScan(False, source, _rrd_contents(source))
     except RuntimeError as exc:  # rerun's reader: "file too small to be an RRD", a bad first frame
         return _RrdScan(False, source, unreadable=f"no recording can be read ({exc})")
-
-
-def rrd_last_step(path: Path) -> int | None:
-    """The last step a truncated ``.rrd`` holds (``None``: none, or no recording can be read)."""
-    with tempfile.TemporaryDirectory(dir=path.parent) as tmp_dir:
-        scan = _scan_rrd(path, Path(tmp_dir))
-        return None if scan.complete else scan.last_step()
 
 
 def repair_rrd(path: Path, until: int | None = None, *, scan: _RrdScan | None = None) -> Repaired:
