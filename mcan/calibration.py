@@ -315,6 +315,19 @@ def _steady_displacement(x: FloatArray, bb: NDArray[np.int64], cx: float, cy: fl
     return (n * s_tx - s_t * s_x) / den, (n * s_ty - s_t * s_y) / den
 
 
+#: Steady-motion schedule of :func:`measure_gain` and :func:`measure_cross` (steps; neurons):
+#: the warm-up from rest, the warm-up from the neighbouring command, the fewest steps and the
+#: least travel a slope is fitted over.
+FIRST_WARMUP_STEPS, WARMUP_STEPS, MEASURE_STEPS, TRAVEL = 100, 10, 20, 3.0
+
+
+def _steady_schedule(c: float, first: bool, first_warmup_steps: int, warmup_steps: int, measure_steps: int,
+                     travel: float) -> tuple[int, int]:
+    """``(warm-up steps, measured steps)`` for command ``c`` (neurons/step): the longer warm-up
+    from rest when ``first``, and at least ``travel`` neurons of motion measured."""
+    return first_warmup_steps if first else warmup_steps, max(measure_steps, math.ceil(travel / c))
+
+
 @functools.lru_cache(maxsize=64)
 def measure_gain(
     params: NetworkParams,
@@ -325,10 +338,10 @@ def measure_gain(
     n_commands: int = 49,
     fine_to: float = 0.0,
     fine_step: float = 0.02,
-    first_warmup_steps: int = 100,
-    warmup_steps: int = 10,
-    measure_steps: int = 20,
-    travel: float = 3.0,
+    first_warmup_steps: int = FIRST_WARMUP_STEPS,
+    warmup_steps: int = WARMUP_STEPS,
+    measure_steps: int = MEASURE_STEPS,
+    travel: float = TRAVEL,
     coarse_warmup_steps: int = 6,
     coarse_measure_steps: int = 12,
 ) -> GainTable:
@@ -381,7 +394,7 @@ def measure_gain(
     for i in range(1, commands.size):
         cmd = float(commands[i])
         if cmd <= fine_to:  # steady motion, continuing from the previous command's bump
-            warm, steps = first_warmup_steps if i == 1 else warmup_steps, max(measure_steps, math.ceil(travel / cmd))
+            warm, steps = _steady_schedule(cmd, i == 1, first_warmup_steps, warmup_steps, measure_steps, travel)
         else:  # beyond the fine range (fast turns, fast sheets: single steps in a drive): from rest
             x[...] = base
             bb[:] = bbox_of(base)
@@ -412,10 +425,10 @@ def measure_cross(
     max_command: float,
     fine_to: float,
     n_steps: int = 8,
-    first_warmup_steps: int = 100,
-    warmup_steps: int = 10,
-    measure_steps: int = 20,
-    travel: float = 3.0,
+    first_warmup_steps: int = FIRST_WARMUP_STEPS,
+    warmup_steps: int = WARMUP_STEPS,
+    measure_steps: int = MEASURE_STEPS,
+    travel: float = TRAVEL,
 ) -> GainTable:
     """The sheet's gain table with its cross-axis correction (:attr:`GainTable.cross`).
 
@@ -450,9 +463,9 @@ def measure_cross(
         bb = bbox_of(x)
         for j in range(max(i, 1), n_steps + 1):
             b = j * h
+            warm, steps = _steady_schedule(a, j == max(i, 1), first_warmup_steps, warmup_steps, measure_steps, travel)
             gx, gy = _steady_displacement(x, bb, a, b, params.iterations, params.gamma, params.phi, k, k, work,
-                                          first_warmup_steps if j == max(i, 1) else warmup_steps,
-                                          max(measure_steps, math.ceil(travel / a)))
+                                          warm, steps)
             if not (math.isfinite(gx) and math.isfinite(gy)):
                 return base_table  # the bump does not survive the diagonal motion: no correction
             cross[i, j] = gx / g(a)
