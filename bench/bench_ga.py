@@ -42,7 +42,7 @@ from mcan.params import NetworkParams
 from mcan.tracker import DEFAULT_RING, DEFAULT_SHEET, Tracker, TrackerConfig
 from pipeline.config.schema import Config, register, to_object
 from pipeline.run import CONF_DIR
-from pipeline.stages.tune import load_network_yaml, run_tune
+from pipeline.stages.tune import json_safe, load_network_yaml, run_tune
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_ROOT = ROOT.parent / "shared" / "data" / "csn-paper"
@@ -142,7 +142,7 @@ def main() -> int:
         },
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "ga.json").write_text(json.dumps(_safe(report), indent=2) + "\n")
+    (args.out / "ga.json").write_text(json.dumps(json_safe(report), indent=2) + "\n")
     print(f"wrote {args.out / 'ga.json'}")
     if args.write_conf:
         conf = ROOT / "conf" / "network" / "tuned.yaml"
@@ -150,16 +150,6 @@ def main() -> int:
         conf.write_text(Path(res["files"]["network"]).read_text())
         print(f"wrote {conf}")
     return 0
-
-
-def _safe(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_safe(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 if __name__ == "__main__":

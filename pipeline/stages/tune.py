@@ -93,6 +93,7 @@ __all__ = [
     "TARGETS",
     "GACollapseError",
     "check_ga",
+    "json_safe",
     "load_network_yaml",
     "network_yaml_text",
     "plot_fitness",
@@ -462,15 +463,17 @@ def _write_outputs(cfg: Config, out: Path, ck: dict[str, Any], command: str, she
         "resumed_from": resumed_from,
         "collapsed_penalty": "-inf (ranked last, counted in n_collapsed, excluded from mean/std)",
     }
-    write_text_atomic(files["settings"], json.dumps(_json_safe(info), indent=2) + "\n")
+    write_text_atomic(files["settings"], json.dumps(json_safe(info), indent=2) + "\n")
     return {k: str(v) for k, v in files.items()}
 
 
-def _json_safe(obj: Any) -> Any:
+def json_safe(obj: Any) -> Any:
+    """``obj`` with string keys, lists for tuples and ``None`` for a NaN or infinite float
+    (strict JSON), for the tune stage's files and the GA benchmark's report."""
     if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
+        return {str(k): json_safe(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
+        return [json_safe(v) for v in obj]
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     return obj
