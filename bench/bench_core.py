@@ -27,7 +27,7 @@ from llvmlite import ir
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from mcan.calibration import compensate_xy
+from mcan.calibration import compensate_xy, transient_xy
 from mcan.errors import ConfigError, NetworkCollapseError
 from mcan.io import load_kitti_drive
 from mcan.metrics import paper_ate_per_m
@@ -193,6 +193,7 @@ PHASES = ("ring", "ring_decoding", "sheet_update", "sheet_decoding", "bookkeepin
 @numba.njit(cache=True)
 def _timed_steps(v, w, ring_x, ring_bb, ring_kr, ring_kc, ring_gamma, ring_phi, ring_iters, ring_work,
                  ring_tab_d, ring_tab_c, sheets, bbs, kern, gamma, phi, iters, work, tab_d, tab_c, cross, cross_step,
+                 lag, lag_step, build, relax, drift, drift_step, built,
                  scales, dec, dec0, wraps, origin, out_x, out_y, cyc):  # pragma: no cover
     """The step of :func:`mcan.tracker._run_steps` (no snapshots, no collapse checks) with the
     cycle counter read between its phases: ``cyc[t]`` = cycles of each of :data:`PHASES`."""
@@ -218,7 +219,9 @@ def _timed_steps(v, w, ring_x, ring_bb, ring_kr, ring_kc, ring_gamma, ring_phi, 
                 k = j
                 break
         d = v[t] / scales[k]
-        cx, cy = compensate_xy(d * math.cos(heading), d * math.sin(heading), tab_d, tab_c, cross, cross_step)
+        dx, dy = transient_xy(d * math.cos(heading), d * math.sin(heading), dec[k, 0], dec[k, 1], built, k,
+                              lag, lag_step, build, relax, drift, drift_step)
+        cx, cy = compensate_xy(dx, dy, tab_d, tab_c, cross, cross_step)
         cx /= iters
         cy /= iters
         for _ in range(iters):
@@ -248,6 +251,12 @@ def _timed_steps(v, w, ring_x, ring_bb, ring_kr, ring_kc, ring_gamma, ring_phi, 
         cyc[t, 2] = c4 - c3
         cyc[t, 3] = c5 - c4
         cyc[t, 4] = (c3 - c2) + (c6 - c5)
+
+
+def _transients(tr):
+    """The sheet-transient arguments of the compiled step (:func:`mcan.calibration.transient_xy`)."""
+    t = tr.sheet_transients
+    return t.lag, t.lag_step, t.build, t.relax, t.drift, t.drift_step, tr._built
 
 
 def phase_breakdown(name: str, d, repeats: int = 5) -> dict[str, float]:
@@ -282,7 +291,7 @@ def phase_breakdown(name: str, d, repeats: int = 5) -> dict[str, float]:
         _timed_steps(d.v, d.w, tr._ring, tr._ring_bb, tr._ring_kr, tr._ring_kc, cfg.ring.gamma, cfg.ring.phi,
                      cfg.ring.iterations, tr._ring_work, ring_d, ring_c, tr._sheets, tr._bbs, tr._kern,
                      cfg.sheet.gamma, cfg.sheet.phi, cfg.sheet.iterations, tr._work, sheet_d, sheet_c, cross,
-                     cross_step, tr._scales, tr._dec, tr._dec0, tr._wraps, tr._origin, x, y, cyc)
+                     cross_step, *_transients(tr), tr._scales, tr._dec, tr._dec0, tr._wraps, tr._origin, x, y, cyc)
         if not (np.array_equal(x, ref.x[1:]) and np.array_equal(y, ref.y[1:])):
             raise RuntimeError(f"phase replay of {name} differs from Tracker.run")
         per_step = cyc.sum(axis=1).astype(np.float64)

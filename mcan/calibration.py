@@ -7,6 +7,12 @@ and the decoded motion per step is a non-linear function ``g(c)`` of the command
 measures ``g`` on the network itself (steady motion of a settled bump, decoded by circular
 mean) and inverts it, so a tracker can command ``c = g^-1(d)`` to move the bump by the desired
 ``d`` neurons. The network dynamics are unchanged: only the velocity input is rescaled.
+
+The steady gain leaves two offsets that do not grow with the distance, measured here too
+(:func:`measure_transients`) and made up for in the velocity input (:func:`transient_xy`): the
+start lag (a bump set moving from rest moves slower while its moving shape builds up, and
+keeps the loss) and the cross-axis drift (a bump moving along one axis creeps along the other
+toward the half-neuron phase there).
 """
 
 from __future__ import annotations
@@ -31,8 +37,9 @@ from mcan.params import NetworkParams
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["MIN_GAIN", "REST_TOLERANCE", "GainTable", "check_gain", "check_network", "command_grid", "compensate",
-           "compensate_xy", "measure_cross", "measure_gain", "settled_bump"]
+__all__ = ["MIN_GAIN", "REST_TOLERANCE", "GainTable", "Transients", "check_gain", "check_network", "command_grid",
+           "compensate", "compensate_xy", "measure_cross", "measure_gain", "measure_transients", "settled_bump",
+           "transient_xy"]
 
 #: Smallest motion gain ``g(c) / c`` of a usable network: below it the bump barely moves.
 MIN_GAIN = 0.1
@@ -473,3 +480,314 @@ def measure_cross(
                 cross[j, i] = gy / g(b)
     cross.setflags(write=False)
     return GainTable(base_table.command, base_table.displacement, True, cross, h)
+
+
+# --------------------------------------------------------------------------------------------
+# transients of a sheet's bump: the start lag and the cross-axis phase drift
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Transients:
+    """What a sheet's bump does beyond its steady gain (:func:`measure_transients`), per step.
+
+    Attributes
+    ----------
+    lag, lag_step:
+        Start lag: a bump set moving from rest trails the steady motion of the gain table by a
+        fixed amount once its moving shape has built up (it elongates along the motion over a
+        few tens of steps, moving slower meanwhile). ``lag[i, j]`` is that amount (neurons,
+        along the axis moving at ``i * lag_step`` neurons/step while the other moves at
+        ``j * lag_step``; negative: it leads). Stopping does not give it back.
+    build, relax:
+        Rates (per step) at which the moving shape builds up while the sheet moves, and
+        relaxes back to the shape at rest while it is updated without motion: the part of
+        the lag still to come after ``t`` steps of motion from rest is ``(1 - build)^t``.
+    drift, drift_step:
+        Cross-axis drift: a bump moving along one axis creeps along the other toward the
+        half-neuron phase there. ``drift[p, j]`` is that motion (neurons/step) at sub-neuron
+        phase ``p / (P - 1) / 2`` (``P`` rows, phases 0 to 0.5) along the still axis, while the
+        other moves at ``j * drift_step`` neurons/step; it is odd about phase 0.5 (phase
+        ``1 - q`` drifts by minus the drift at ``q``).
+    """
+
+    lag: FloatArray = field(default_factory=lambda: np.zeros((1, 1)))
+    lag_step: float = 0.0
+    build: float = 0.0
+    relax: float = 0.0
+    drift: FloatArray = field(default_factory=lambda: np.zeros((1, 1)))
+    drift_step: float = 0.0
+
+    @property
+    def valid(self) -> bool:
+        """Whether any correction was measured (``False``: :func:`transient_xy` leaves the motion as it is)."""
+        return bool(self.lag.shape[0] > 1 or self.drift.shape[0] > 1)
+
+
+@numba.njit(cache=True)
+def _interp_row(row: FloatArray, step: float, m: float) -> float:
+    """``row`` (values at ``0, step, 2 step, ...``) at ``m``, linear, clamped at the end."""
+    u = min(m / step, float(row.size - 1))
+    i = min(int(u), row.size - 2)
+    f = u - i
+    return float((1.0 - f) * row[i] + f * row[i + 1])
+
+
+@numba.njit(cache=True)
+def _drift_at(drift: FloatArray, drift_step: float, position: float, other: float) -> float:
+    """Cross-axis drift (neurons/step) of a bump decoded at ``position`` (neurons) along the
+    still axis while the other axis moves by ``other`` neurons/step (:attr:`Transients.drift`)."""
+    phase = position - math.floor(position)
+    sign = 1.0
+    if phase > 0.5:
+        phase = 1.0 - phase
+        sign = -1.0
+    u = phase * 2.0 * (drift.shape[0] - 1)
+    i = min(int(u), drift.shape[0] - 2)
+    f = u - i
+    return float(sign * ((1.0 - f) * _interp_row(drift[i], drift_step, other)
+                         + f * _interp_row(drift[i + 1], drift_step, other)))
+
+
+@numba.njit(cache=True)
+def transient_xy(dx: float, dy: float, pos_x: float, pos_y: float, state: FloatArray, k: int, lag: FloatArray,
+                 lag_step: float, build: float, relax: float, drift: FloatArray,
+                 drift_step: float) -> tuple[float, float]:
+    """Displacement (neurons/step) to ask of a sheet whose bump should move by ``(dx, dy)``.
+
+    ``pos_x``, ``pos_y`` are its decoded position (neurons) before the step and ``state[k]``
+    the fraction of its start lag already built up (0 at rest shape, updated in place).
+    The lag still to come, ``lag(|dx|, |dy|) * (1 - state)``, is made up at the rate ``build``
+    (``lag(.) * build * (1 - state)`` per step, along each axis in the direction of its motion),
+    the cross-axis drift along each axis is subtracted, and the state builds up (or relaxes
+    at ``relax`` when the sheet moves by less than ``lag_step``). Then invert the gain
+    (:func:`compensate_xy`). The identity for tables of size 1.
+    """
+    ax = abs(dx)
+    ay = abs(dy)
+    ox = dx
+    oy = dy
+    if lag.shape[0] > 1:
+        a = state[k]
+        owed = build * (1.0 - a)
+        lx = _bilinear(lag, ax / lag_step, ay / lag_step)
+        ly = _bilinear(lag, ay / lag_step, ax / lag_step)
+        ox += owed * (lx if dx >= 0 else -lx) if ax > 0.0 else 0.0
+        oy += owed * (ly if dy >= 0 else -ly) if ay > 0.0 else 0.0
+        moving = min(1.0, math.hypot(ax, ay) / lag_step)
+        state[k] = a + moving * build * (1.0 - a) - (1.0 - moving) * relax * a
+    if drift.shape[0] > 1:  # measured on a still axis: faded out as the axis itself moves
+        ox -= max(0.0, 1.0 - ax / drift_step) * _drift_at(drift, drift_step, pos_x, ay)
+        oy -= max(0.0, 1.0 - ay / drift_step) * _drift_at(drift, drift_step, pos_y, ax)
+    return ox, oy
+
+
+@numba.njit(cache=True)
+def _drive(x: FloatArray, bb: NDArray[np.int64], dx: float, dy: float, steps: int, iters: int, gamma: float,
+           phi: float, k: FloatArray, work: FloatArray, tab_d: FloatArray, tab_c: FloatArray, cross: FloatArray,
+           cross_step: float, out: FloatArray) -> bool:
+    """Move the bump ``x`` (support box ``bb``, both updated in place) by ``(dx, dy)`` neurons per step
+    for ``steps`` steps through the gain inverse (:func:`compensate_xy`), as the tracker does.
+
+    ``out[t]`` receives the unwrapped decoded motion (columns, rows) after step ``t`` minus the
+    asked one (``out`` may have fewer rows than ``steps``: the later steps are not recorded).
+    Returns ``False`` if the bump collapses or spreads over a whole axis.
+    """
+    n_rows, size = x.shape
+    cx, cy = compensate_xy(dx, dy, tab_d, tab_c, cross, cross_step)
+    px = _decode_axis_window(x, bb, 1)
+    py = _decode_axis_window(x, bb, 0)
+    ex = 0.0
+    ey = 0.0
+    for t in range(steps):
+        for _ in range(iters):
+            if not sheet_iterate_local(x, bb, cx / iters, cy / iters, gamma, phi, k, k, work):
+                return False
+        if bb[3] >= size or bb[1] >= n_rows:
+            return False
+        nx = _decode_axis_window(x, bb, 1)
+        ny = _decode_axis_window(x, bb, 0)
+        ex += (nx - px - dx + size / 2) % size - size / 2
+        ey += (ny - py - dy + n_rows / 2) % n_rows - n_rows / 2
+        px = nx
+        py = ny
+        if t < out.shape[0]:
+            out[t, 0] = ex
+            out[t, 1] = ey
+    return True
+
+
+def _fit_lag(err: FloatArray, disp: tuple[float, float], rates: FloatArray) -> tuple[FloatArray, float, float]:
+    """Fit ``err[t, axis] = c - L (1 - (1 - r)^(t+1)) + s (t+1) + ripple`` to a start from rest.
+
+    The ripple is a Fourier series (3 harmonics) in each moving axis' sub-neuron phase
+    ``disp * (t+1)``; ``r`` is shared by the axes and chosen from ``rates`` by least squares
+    (for every rate at once: the build-up column is projected off the other columns).
+    Returns the offsets ``L - c`` per axis (0 for an axis that does not move: neurons), ``r``
+    and the fraction of the error's variance the fit leaves.
+    """
+    t = np.arange(1, err.shape[0] + 1, dtype=np.float64)
+    build = -(1.0 - (1.0 - rates[None, :]) ** t[:, None])  # (T, R)
+    moving = [axis for axis in range(2) if disp[axis] != 0.0]
+    cost = np.zeros(rates.size)
+    fixed = {}
+    for axis in moving:
+        psi = 2.0 * math.pi * ((disp[axis] * t) % 1.0)
+        cols = [np.ones_like(t), t] + [f(h * psi) for h in (1, 2, 3) for f in (np.cos, np.sin)]
+        q, _ = np.linalg.qr(np.column_stack(cols))
+        y = err[:, axis] - q @ (q.T @ err[:, axis])
+        b = build - q @ (q.T @ build)
+        cost += float(y @ y) - (b.T @ y) ** 2 / np.maximum(np.sum(b * b, axis=0), 1e-300)
+        fixed[axis] = np.column_stack(cols)
+    if not moving:
+        return np.zeros(2), 0.0, 1.0
+    best = int(np.argmin(cost))
+    lags = np.zeros(2)
+    for axis in moving:
+        a = np.column_stack((build[:, best], fixed[axis]))
+        coef, *_ = np.linalg.lstsq(a, err[:, axis], rcond=None)
+        lags[axis] = coef[0] - coef[1]
+    var = float(sum(np.sum((err[:, a] - err[:, a].mean()) ** 2) for a in moving))
+    return lags, float(rates[best]), float(cost[best]) / var if var > 0 else 1.0
+
+
+#: Schedule of :func:`measure_transients`: steps of a start from rest (and of a restart), the
+#: cells of the lag table along each axis (commands every ``fine_to / LAG_CELLS``), the build-up
+#: rates tried, the stops (steps) of the relaxation measurement, the phases of the drift table
+#: (0 to 0.5) and its warm-up and measured steps.
+LAG_STEPS, LAG_CELLS = 300, 12
+BUILD_RATES = np.geomspace(0.005, 0.3, 24)
+RELAX_STOPS = (0, 5, 10, 20, 40, 80, 160)
+DRIFT_PHASES, DRIFT_WARMUP, DRIFT_STEPS = 5, 100, 100
+
+
+class _Sheet:
+    """A sheet network driven through its gain inverse (the measurements of :func:`measure_transients`)."""
+
+    def __init__(self, params: NetworkParams, size: int, table: GainTable) -> None:
+        self.p = params
+        self.k = excitation_kernel(params.excitation_radius)
+        self.work = np.zeros((4, size, size))
+        self.base = settled_bump(params, (size, size))
+        self.tab = (table.displacement, table.command, table.cross, table.cross_step)
+
+    def start(self) -> tuple[FloatArray, NDArray[np.int64]]:
+        """A fresh settled bump and its support box."""
+        x = self.base.copy()
+        return x, bbox_of(x)
+
+    def drive(self, x: FloatArray, bb: NDArray[np.int64], dx: float, dy: float, steps: int,
+              record: int = 0) -> FloatArray:
+        """Move ``x`` by ``(dx, dy)`` neurons per step (:func:`_drive`); the errors of the first ``record`` steps."""
+        out = np.zeros((record, 2))
+        if not _drive(x, bb, dx, dy, steps, self.p.iterations, self.p.gamma, self.p.phi, self.k, self.work,
+                      *self.tab, out):
+            raise NetworkCollapseError("the bump did not survive the transient measurement", network="sheet")
+        return out
+
+
+def _lag_table(net: _Sheet, h: float) -> tuple[FloatArray, float]:
+    """Start lags (neurons) for commands ``(i h, j h)`` (:attr:`Transients.lag`) and the build-up rate.
+
+    Each pair ``i <= j`` is driven from the settled bump for :data:`LAG_STEPS` steps and fitted
+    by :func:`_fit_lag`; the square sheet's symmetry gives ``(j, i)``. The rate is the median
+    of the fits whose lag is at least a quarter of the largest (where it is well defined).
+    """
+    n = LAG_CELLS
+    lag = np.zeros((n + 1, n + 1))
+    fits: list[tuple[float, float]] = []
+    for i in range(n + 1):
+        for j in range(max(i, 1), n + 1):
+            x, bb = net.start()
+            err = net.drive(x, bb, i * h, j * h, LAG_STEPS, LAG_STEPS)
+            lags, r, _ = _fit_lag(err, (i * h, j * h), BUILD_RATES)
+            lag[i, j], lag[j, i] = (lags[0], lags[1]) if i != j else (lags.mean(), lags.mean())
+            fits.append((r, float(np.abs(lags).max())))
+    big = max(size for _, size in fits)
+    rates = [r for r, size in fits if size >= 0.25 * big]
+    return lag, float(np.median(rates)) if big > 0 else 0.0
+
+
+def _relax_rate(net: _Sheet, lag: FloatArray, h: float, build: float) -> float:
+    """Rate (per step) at which a moving bump's shape relaxes while its sheet is updated at rest.
+
+    The bump is driven along one axis at the command of the largest start lag, held for each
+    of :data:`RELAX_STOPS` steps, driven again: the lag of the restart grows from none to the
+    start lag from rest as ``1 - (1 - relax)^stop``.
+    """
+    i = int(np.argmax(np.abs(lag[:, 0])))
+    if i == 0 or build <= 0.0:
+        return 0.0
+    m = i * h
+    again = []
+    for stop in RELAX_STOPS:
+        x, bb = net.start()
+        net.drive(x, bb, m, 0.0, LAG_STEPS)
+        net.drive(x, bb, 0.0, 0.0, stop)
+        err = net.drive(x, bb, m, 0.0, LAG_STEPS, LAG_STEPS)
+        again.append(_fit_lag(err, (m, 0.0), np.array([build]))[0][0])
+    full = lag[i, 0] - again[0]
+    frac = (np.array(again) - again[0]) / full
+    stops = np.asarray(RELAX_STOPS, dtype=np.float64)
+    cost = [float(np.sum((1.0 - (1.0 - r) ** stops - frac) ** 2)) for r in BUILD_RATES]
+    return float(BUILD_RATES[int(np.argmin(cost))])
+
+
+def _drift_table(net: _Sheet, h: float) -> FloatArray:
+    """Cross-axis drift (neurons/step) at phases ``0, 1/8, ..., 1/2`` (:data:`DRIFT_PHASES`) of the
+    still axis for motions ``j h`` (``j = 0 .. LAG_CELLS``) along the other (:attr:`Transients.drift`).
+
+    The settled bump is moved slowly (0.01 neurons/step) along the columns to each inner phase
+    and left at rest for 50 steps; it is then driven along the rows, and after
+    :data:`DRIFT_WARMUP` steps the slope of its column position over :data:`DRIFT_STEPS` steps
+    is the drift at the phase it was decoded at (interpolated onto the table's phases, with
+    none at phases 0 and 1/2, where the bump is symmetric).
+    """
+    phases = np.linspace(0.0, 0.5, DRIFT_PHASES)
+    drift = np.zeros((DRIFT_PHASES, LAG_CELLS + 1))
+    t = np.arange(DRIFT_STEPS, dtype=np.float64)
+    for j in range(1, LAG_CELLS + 1):
+        at = [0.0]
+        val = [0.0]
+        for q in phases[1:-1]:
+            x, bb = net.start()
+            net.drive(x, bb, 0.01, 0.0, round(q / 0.01))
+            net.drive(x, bb, 0.0, 0.0, 50)
+            net.drive(x, bb, 0.0, j * h, DRIFT_WARMUP)
+            start = _decode_axis_window(x, bb, 1)
+            err = net.drive(x, bb, 0.0, j * h, DRIFT_STEPS, DRIFT_STEPS)
+            at.append(float((start + err[DRIFT_STEPS // 2, 0]) % 1.0))
+            val.append(float(np.polyfit(t, err[:, 0], 1)[0]))
+        at.append(0.5)
+        val.append(0.0)
+        order = np.argsort(at)
+        drift[:, j] = np.interp(phases, np.asarray(at)[order], np.asarray(val)[order])
+    return drift
+
+
+@functools.lru_cache(maxsize=64)
+def measure_transients(params: NetworkParams, *, size: int, max_command: float, fine_to: float) -> Transients:
+    """Measure a sheet's start lag, its build-up and relaxation rates and its cross-axis drift.
+
+    The steady gain table (:func:`measure_cross` with ``max_command`` and ``fine_to``) makes a
+    bump in steady motion move as asked; these are what it leaves (see :class:`Transients`),
+    measured through that table over commands up to ``fine_to`` (every ``fine_to / LAG_CELLS``):
+    the lag of a start from rest per pair of commands (:func:`_lag_table`), the relaxation at
+    rest (:func:`_relax_rate`) and the drift (:func:`_drift_table`). No correction (an empty
+    :class:`Transients`) for a network whose gain table is not valid or does not reach ``fine_to``,
+    or whose bump does not survive the measurement.
+
+    Cached per argument set.
+    """
+    table = measure_cross(params, size=size, max_command=max_command, fine_to=fine_to)
+    if not table.valid or table.command[-1] < fine_to or table.cross.shape[0] < 2:
+        return Transients()
+    net = _Sheet(params, size, table)
+    h = fine_to / LAG_CELLS
+    try:
+        lag, build = _lag_table(net, h)
+        relax = _relax_rate(net, lag, h, build)
+        drift = _drift_table(net, h)
+    except NetworkCollapseError:
+        return Transients()
+    for arr in (lag, drift):
+        arr.setflags(write=False)
+    return Transients(lag, h, build, relax, drift, h)

@@ -13,6 +13,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
+from mcan.calibration import transient_xy
 from mcan.network import decode_axis, sheet_iterate_full
 from mcan.tracker import Tracker, TrackResult
 
@@ -22,8 +23,8 @@ __all__ = ["run_reference"]
 def run_reference(tracker: Tracker, v: ArrayLike, w: ArrayLike) -> TrackResult:
     """Track ``(v, w)`` from ``tracker``'s current state with whole-array numpy updates.
 
-    The tracker supplies the configuration, the measured gain tables (used when
-    ``compensate_gain`` is set), the operating envelope and the start state; it is not advanced.
+    The tracker supplies the configuration, the measured gain tables and sheet transients (used
+    when ``compensate_gain`` is set), the operating envelope and the start state; it is not advanced.
     """
     va, wa = tracker.check_input(v, w, what="reference tracker input")
     cfg = tracker.config
@@ -35,6 +36,8 @@ def run_reference(tracker: Tracker, v: ArrayLike, w: ArrayLike) -> TrackResult:
     dec = np.array([[decode_axis(s, 1), decode_axis(s, 0)] for s in sheets])
     dec0 = tracker._dec0.copy()
     wraps = tracker.wraps.astype(np.int64)
+    built = tracker._built.copy()
+    tr = tracker.sheet_transients
     x0, y0, h0, ring_pos, acc = tracker._origin
     out_x, out_y, out_h = [tracker.pose.x], [tracker.pose.y], [tracker.pose.heading]
     out_s, out_w = [], []
@@ -51,7 +54,9 @@ def run_reference(tracker: Tracker, v: ArrayLike, w: ArrayLike) -> TrackResult:
         k = int(np.searchsorted(scales, speed, side="left")) if speed <= scales[-1] else scales.size - 1
         d = va[t] / scales[k]
         if cfg.compensate_gain:
-            cx, cy = tracker.sheet_gain.inverse_xy(d * math.cos(heading), d * math.sin(heading))
+            dx, dy = transient_xy(d * math.cos(heading), d * math.sin(heading), dec[k, 0], dec[k, 1], built, k,
+                                  tr.lag, tr.lag_step, tr.build, tr.relax, tr.drift, tr.drift_step)
+            cx, cy = tracker.sheet_gain.inverse_xy(dx, dy)
         else:
             cx, cy = d * math.cos(heading), d * math.sin(heading)
         cx /= cfg.sheet.iterations

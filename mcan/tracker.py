@@ -18,7 +18,9 @@ Per time step, with odometry ``v`` (m/step) and ``w`` (rad/step):
 
 With ``compensate_gain`` the commanded shifts of ring and sheets are passed through the inverse
 of each network's measured motion gain (:mod:`mcan.calibration`), so the bump moves by the
-desired amount; the network dynamics are those of the paper either way.
+desired amount, and a sheet's displacement is first corrected for its measured start lag and
+cross-axis drift (:func:`mcan.calibration.transient_xy`, state per sheet); the network dynamics
+are those of the paper either way.
 
 The single-scale baseline is the same tracker with one 200 x 200 sheet at 1 m per neuron.
 
@@ -40,12 +42,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from mcan.calibration import (
     GainTable,
+    Transients,
     check_network,
     compensate,
     compensate_xy,
     measure_cross,
     measure_gain,
+    measure_transients,
     settled_bump,
+    transient_xy,
 )
 from mcan.drive import validate_velocities
 from mcan.errors import ConfigError, NetworkCollapseError, TrajectoryError
@@ -87,7 +92,8 @@ class TrackerConfig:
     ring_neurons:
         Neurons of the head-direction ring (paper: 360, one per degree).
     compensate_gain:
-        Invert each network's measured motion gain (see :mod:`mcan.calibration`).
+        Invert each network's measured motion gain and make up for the sheets' start lag and
+        cross-axis drift (see :mod:`mcan.calibration`).
     max_speed:
         Largest speed the tracker accepts (m/step); the sheets' gain is measured up to it
         (with a margin). Faster input is refused (:meth:`Tracker.check_input`), and so is
@@ -333,6 +339,8 @@ def _run_steps(
     sheets: FloatArray, bbs: NDArray[np.int64], kern: FloatArray,
     gamma: float, phi: float, iters: int, work: FloatArray,
     tab_d: FloatArray, tab_c: FloatArray, cross: FloatArray, cross_step: float,
+    lag: FloatArray, lag_step: float, build: float, relax: float, drift: FloatArray, drift_step: float,
+    built: FloatArray,
     scales: FloatArray, dec: FloatArray, dec0: FloatArray, wraps: NDArray[np.int64],
     origin: FloatArray,
     out_x: FloatArray, out_y: FloatArray, out_h: FloatArray,
@@ -343,6 +351,9 @@ def _run_steps(
     """Run ``len(v)`` tracker steps; returns ``(status, step)``: status 0 = ok (step -1),
     1 = ring collapsed, 2 + k = sheet k collapsed (at 0-based ``step``), -1 = paused after
     ``step`` because a snapshot's bump outgrew its window (the caller reads the whole sheets).
+
+    The moved sheet's displacement goes through its transients (:func:`mcan.calibration.transient_xy`,
+    with ``built[k]`` its start lag built so far), then through the gain inverse.
 
     If ``every > 0``, a snapshot is recorded after each step that completes a multiple of
     ``every`` steps (counted from reset; slot 0 = the first after ``t0``): the ring activity,
@@ -370,7 +381,9 @@ def _run_steps(
                 break
         # 3. move the selected sheet along the decoded heading (backwards when v < 0)
         d = v[t] / scales[k]
-        cx, cy = compensate_xy(d * math.cos(heading), d * math.sin(heading), tab_d, tab_c, cross, cross_step)
+        dx, dy = transient_xy(d * math.cos(heading), d * math.sin(heading), dec[k, 0], dec[k, 1], built, k,
+                              lag, lag_step, build, relax, drift, drift_step)
+        cx, cy = compensate_xy(dx, dy, tab_d, tab_c, cross, cross_step)
         cx /= iters
         cy /= iters
         sheet = sheets[k]
@@ -587,6 +600,11 @@ class Tracker(TrackerBase):
         self._work = np.zeros((4, n, n))
         self._ring_work = np.zeros((4, 1, cfg.ring_neurons))
         self.sheet_gain, self.ring_gain = self._measure_networks()
+        #: The sheets' start lag and cross-axis drift, made up for with the gain (none without it).
+        self.sheet_transients = (
+            measure_transients(cfg.sheet, size=cfg.size, max_command=3.0 * cfg.max_sheet_shift,
+                               fine_to=min(cfg.max_sheet_shift, FINE_SHEET_SHIFT))
+            if cfg.compensate_gain else Transients())
         self.speed_limit, self.turn_limit, self.envelope_note = self._envelope()
         # (displacement, command) tables handed to the compiled step, and the sheets' cross-axis
         # correction (cross, cross_step); size 1 means no compensation
@@ -725,6 +743,7 @@ class Tracker(TrackerBase):
         self._bbs = np.tile(self._sheet_base_bb, (self._m, 1))
         self._dec = np.tile(self._sheet_base_dec, (self._m, 1))
         self._dec0 = self._dec.copy()
+        self._built = np.zeros(self._m)  # start lag built up per sheet (0: the shape at rest)
         self._wraps = np.zeros((self._m, 2), dtype=np.int64)
         ring_pos = _decode_axis_window(self._ring, self._ring_bb, 1)
         # origin = [x0, y0, heading0, last ring position, accumulated heading change]
@@ -742,6 +761,7 @@ class Tracker(TrackerBase):
         ring, win, corner, box = self._no_snaps if rec is None else (
             rec.ring[slot:], rec.windows[slot:], rec.corners[slot:], rec.boxes[slot:])
         sheet_d, sheet_c, cross, cross_step = self._sheet_table
+        tr = self.sheet_transients
         status, step = _run_steps(
             v, w, self._t,
             self._ring, self._ring_bb, self._ring_kr, self._ring_kc,
@@ -749,6 +769,7 @@ class Tracker(TrackerBase):
             *self._ring_table,
             self._sheets, self._bbs, self._kern, cfg.sheet.gamma, cfg.sheet.phi, cfg.sheet.iterations, self._work,
             sheet_d, sheet_c, cross, cross_step,
+            tr.lag, tr.lag_step, tr.build, tr.relax, tr.drift, tr.drift_step, self._built,
             self._scales, self._dec, self._dec0, self._wraps, self._origin,
             out["x"][sl], out["y"][sl], out["h"][sl], out["scale"][sl], out["wraps"][sl],
             every, ring, win, corner, box,

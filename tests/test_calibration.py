@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcan.calibration import command_grid, measure_cross
+from mcan.calibration import command_grid, measure_cross, measure_transients
 from mcan.tracker import Tracker, TrackerConfig
 from pipeline.config.networks import load_network_yaml
 
@@ -74,3 +74,73 @@ def test_the_cross_axis_correction_is_measured_and_is_needed(shipped: Tracker) -
     same = measure_cross(shipped.config.sheet, size=100, max_command=3.0 * shipped.config.max_sheet_shift,
                          fine_to=1.25)
     assert same is g  # one measurement per parameter set (cached)
+
+
+def _along_track(tracker: Tracker, v: np.ndarray, heading: float) -> tuple[np.ndarray, np.ndarray]:
+    """Errors (neurons of the sheet the first step lands on) along and across the heading of a
+    straight drive from rest, at every step (index 0: the start)."""
+    tracker.reset(heading0=heading)
+    res = tracker.run(v, np.zeros(v.size))
+    u = np.array([math.cos(heading), math.sin(heading)])
+    err = res.xy - np.outer(np.concatenate(([0.0], np.cumsum(v))), u)
+    assert np.all(np.isfinite(err))
+    scale = tracker.config.scales[res.scale_index[0]]
+    return err @ u / scale, err @ np.array([-u[1], u[0]]) / scale
+
+
+@pytest.mark.parametrize("v", [0.07, 0.37, 1.46, 2.8, 10.3])
+def test_a_start_from_rest_loses_no_distance(shipped: Tracker, v: float) -> None:
+    """A bump set moving from rest trails while its moving shape builds up (about 30 steps) and
+    keeps the loss. With the start lag made up for, the steady track extrapolated back to the
+    start (a line through the along-track error of steps 100-300, which leaves out the table's
+    own slope) passes within 1e-3 neurons of it, on each sheet and heading; without the
+    correction it passed 2e-3 to 7.8e-3 neurons behind (or ahead, at 0.7 neurons per step)."""
+    steps = 300
+    t = np.arange(steps + 1)
+    for h in (0.0, math.pi / 2, 0.3, math.pi / 4, 2.5):
+        along, _ = _along_track(shipped, np.full(steps, v), h)
+        slope, offset = np.polyfit(t[100:], along[100:], 1)
+        assert abs(offset) < 1e-3, (v, h, offset)
+        assert abs(slope) < 1e-4  # the steady motion itself is the gain table's
+
+
+def test_a_restart_after_a_stop_loses_no_distance(shipped: Tracker) -> None:
+    """The finest sheet, updated at rest while the vehicle stands, relaxes to the shape at rest,
+    so a restart trails again: 150 steps at 0.1 m/step, 100 standing, 150 more end within 3e-3
+    neurons of the true position (without the correction 9.2e-3 behind: two start lags)."""
+    v = np.concatenate([np.full(150, 0.1), np.zeros(100), np.full(150, 0.1)])
+    along, across = _along_track(shipped, v, 0.0)
+    assert np.abs(along[-20:]).mean() < 3e-3, along[-20:].mean()
+    assert np.abs(across).max() < 1e-9  # along an axis: nothing sideways
+
+
+def test_a_nearly_axis_aligned_drive_does_not_drift_sideways(shipped: Tracker) -> None:
+    """A bump moving along one axis creeps along the other toward the half-neuron phase, so the
+    tiny sideways part of a nearly axis-aligned drive grew by 10-20 %: KITTI-like 1.46 m/step at
+    2-4 mrad off the axis ended 0.017 neurons (6.6 cm) off sideways after 300 steps. With the
+    drift made up for, within 5e-3 neurons; the along-track end error within 3e-3."""
+    for base in (0.0, math.pi / 2, math.pi):
+        for off in (0.002, -0.004):
+            along, across = _along_track(shipped, np.full(300, 1.46), base + off)
+            assert abs(across[-20:].mean()) < 5e-3, (base, off, across[-20:].mean())
+            assert abs(along[-20:].mean()) < 3e-3, (base, off, along[-20:].mean())
+
+
+def test_the_transients_are_measured_on_the_network(shipped: Tracker) -> None:
+    """The start lag, its build-up and relaxation rates and the drift come from the shipped
+    sheet itself, are large enough to matter, have the sheet's symmetries, and are measured
+    once per parameter set; a tracker without gain compensation has none."""
+    t = shipped.sheet_transients
+    assert t.valid and t.lag.shape == (13, 13) and t.lag_step == pytest.approx(1.25 / 12)
+    assert np.all(t.lag[0, :] == 0.0)  # an axis that does not move does not lag
+    assert np.abs(t.lag[:, 0]).max() > 5e-3  # several mm on the 1 m sheet, cm on the coarser ones
+    assert 1 / 100 < t.build < 1 / 10 and 1 / 100 < t.relax < 1 / 10  # tens of steps
+    assert np.all(t.drift[0] == 0.0) and np.all(t.drift[-1] == 0.0)  # phases 0 and 1/2: symmetric
+    assert np.all(t.drift[1:-1, 1:] > 0.0)  # toward the half-neuron phase
+    assert np.abs(t.drift).max() < 2e-4
+    same = measure_transients(shipped.config.sheet, size=100, max_command=3.0 * shipped.config.max_sheet_shift,
+                              fine_to=1.25)
+    assert same is t
+    plain = Tracker(TrackerConfig.multiscale(sheet=shipped.config.sheet, ring=shipped.config.ring,
+                                             compensate_gain=False))
+    assert not plain.sheet_transients.valid
