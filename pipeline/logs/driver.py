@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from mcan.drive import Drive, wrap_angle
 from mcan.tracker import ActivityRecord, Tracker, TrackResult
 from pipeline.errors import STOP_SIGNALS
+from pipeline.logs.activity import SnapshotBatch
 from pipeline.logs.records import Event, RunMeta, Sink, Snapshot, StepBlock, build_meta
 from pipeline.logs.settings import BLOCK_STEPS, FLUSH_SECONDS, LogSettings
 from pipeline.logs.writer import SinkThread, switch_interval
@@ -164,10 +165,36 @@ class _Recorded:
     def snapshots(self) -> list[Snapshot]:
         return recorded_snapshots(self.activity, self.result, self.first_step, self.origin, self.size)
 
+    def batch(self) -> SnapshotBatch | None:
+        """The snapshots packed (``None``: there are none)."""
+        packed = SnapshotBatch.from_record(self.activity, self.result, self.first_step, self.origin, self.size)
+        if packed is not None or len(self.activity) == 0:
+            return packed
+        return SnapshotBatch.from_snapshots(self.snapshots())  # a bump outgrew the window: cut one by one
+
 
 def _expand(items: Sequence[Snapshot | _Recorded]) -> list[Snapshot]:
     """The snapshots of ``items``, in order (recorded ones turned into :class:`Snapshot` s)."""
     return [s for item in items for s in (item.snapshots() if isinstance(item, _Recorded) else (item,))]
+
+
+def _pack(items: Sequence[Snapshot | _Recorded]) -> SnapshotBatch | None:
+    """The snapshots of ``items``, in order, as one batch (``None``: there are none)."""
+    parts: list[SnapshotBatch] = []
+    loose: list[Snapshot] = []  # consecutive snapshots taken one by one, packed together
+    for item in items:
+        if isinstance(item, Snapshot):
+            loose.append(item)
+            continue
+        if loose:
+            parts.append(SnapshotBatch.from_snapshots(loose))
+            loose = []
+        packed = item.batch()
+        if packed is not None:
+            parts.append(packed)
+    if loose:
+        parts.append(SnapshotBatch.from_snapshots(loose))
+    return SnapshotBatch.concat(parts) if parts else None
 
 
 class _Stream:
@@ -243,9 +270,9 @@ class _Stream:
         sc[first:], wr[first:] = scale, wraps
         tx, ty, th = d.x[lo:hi], d.y[lo:hi], d.heading[lo:hi]
         events = self._events(steps[first:], scale, wraps)
-        shots = _expand(snaps)
+        shots = _pack(snaps)
         return StepBlock(steps, v, w, x - ox, y - oy, h, tx - ox, ty - oy, th, sc, np.hypot(x - tx, y - ty),
-                         wrap_angle(h - th), wr, tuple(s for s in shots if s.step < hi), events)
+                         wrap_angle(h - th), wr, shots.select(shots.steps < hi) if shots is not None else None, events)
 
     def _events(self, steps: NDArray[Any], scale: NDArray[Any], wraps: NDArray[Any]) -> tuple[Event, ...]:
         out: list[Event] = []

@@ -68,14 +68,13 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from mcan.drive import Drive
 from mcan.tracker import TrackResult
 from pipeline.logs import pb
+from pipeline.logs.activity import SnapshotBatch
 from pipeline.logs.records import (
     RunMeta,
-    Snapshot,
     StepBlock,
     error_status,
     heading_deg,
     lonlat_transformer,
-    wraps_edge,
 )
 
 __all__ = ["FRAMES", "JSON_SCHEMAS", "MOTION_HZ", "TOPICS", "McapSink", "decode_activity_block", "decode_step_block",
@@ -193,7 +192,7 @@ class McapSink:
         self._ring_entity = SceneEntity(frame_id="map", id="hd_ring", frame_locked=False)
         self._ring_pose = Pose()
         self._ring_pose.orientation.w = 1.0
-        self._canvas: np.ndarray | None = None
+        self._canvas_size = 0
         self._image_fields: list[bytes] = []
         self._steps_written = 0
 
@@ -289,12 +288,13 @@ class McapSink:
         for e in block.events:
             self._add("/events", int(meta.step_ns(e.step)), dumps(
                 {"step": e.step, "kind": e.kind, "sheet": e.sheet, "text": e.text}).encode())
-        if block.snapshots:
-            self._add("/activity/values", int(meta.step_ns(block.snapshots[0].step)), _activity(block.snapshots))
+        act = block.activity
+        if act is not None:
+            self._add("/activity/values", int(meta.step_ns(int(act.steps[0]))), _activity(act))
             every = max(1, meta.settings.viewer_every // meta.settings.snapshot_every)
-            for snap in block.snapshots:
-                if (snap.step // meta.settings.snapshot_every) % every == 0 or snap.step == meta.n_steps:
-                    self._snapshot(snap)
+            shown = act.select(((act.steps // meta.settings.snapshot_every) % every == 0) | (act.steps == meta.n_steps))
+            if shown is not None:
+                self._images(shown)
         w.flush()
         self._steps_written = int(block.steps[-1])
 
@@ -375,43 +375,36 @@ class McapSink:
         for j in ticks[done:]:  # none: the block's last pose is a path step
             self._path += blob[j * size : (j + 1) * size]
 
-    def _snapshot(self, snap: Snapshot) -> None:
+    def _images(self, t: SnapshotBatch) -> None:
+        """The activity images, their peaks and the ring drawing of the snapshots ``t``."""
         meta = self._meta
         assert meta is not None
-        ns = int(meta.step_ns(snap.step))
-        n = snap.size
-        img = RawImage(width=n, height=n, encoding="mono8", step=n)
-        img.timestamp.FromNanoseconds(ns)
-        head = img.SerializeToString()  # + frame_id and data, encoded directly (one copy of the pixels less)
-        peaks = snap.peaks
-        pix = self._pixels(n)
-        for k, crop in enumerate(snap.crops):
-            r0, c0, a = crop
-            if wraps_edge(crop, n):  # image row n - 1 - r shows sheet row r (north up)
-                at: Any = np.ix_(n - 1 - (r0 + np.arange(a.shape[0])) % n, (c0 + np.arange(a.shape[1])) % n)
-            else:
-                at, a = (slice(n - r0 - a.shape[0], n - r0), slice(c0, c0 + a.shape[1])), a[::-1]
-            if peaks[k] > 0:
-                pix[at] = np.rint(a * np.float32(255.0 / peaks[k]))
-            self._add(f"/activity/scale{k}", ns, b"".join((head, self._image_fields[k], pix.data)))
-            pix[at] = 0
-        ring_peak = float(snap.ring.max()) if snap.ring.size else 0.0
-        self._add("/activity/peak", ns, json.dumps(
-            {"step": snap.step, "peak": list(peaks), "ring_peak": ring_peak}).encode())
-        self._add("/hd_ring", ns, self._ring_scene(snap, ns))
-
-    def _pixels(self, n: int) -> np.ndarray:
-        """The zero ``n x n`` mono8 canvas, and the constant fields of each sheet's image."""
-        if self._canvas is None or self._canvas.shape[0] != n:
-            self._canvas = np.zeros((n, n), np.uint8)
+        n, m = t.size, t.n_sheets
+        peaks = t.peaks()
+        if not self._image_fields or self._canvas_size != n:
             data_key = pb.varint(_DATA << 3 | 2) + pb.varint(n * n)  # the pixels follow
-            self._image_fields = [pb.field_bytes(_FRAME_ID, f"sheet{k}".encode()) + data_key
-                                  for k in range(len(self._meta.scales) if self._meta else 0)]
-        return self._canvas
+            self._image_fields = [pb.field_bytes(_FRAME_ID, f"sheet{k}".encode()) + data_key for k in range(m)]
+            self._canvas_size = n
+        canvas = np.zeros((len(t) * m, n, n), np.uint8)  # image row n - 1 - r shows sheet row r (north up)
+        window, a, b = t.cells()
+        scale = (255.0 / np.where(peaks > 0, peaks, 1.0).astype(np.float64)).astype(np.float32).ravel()
+        rows, cols = (t.row0.ravel()[window] + a) % n, (t.col0.ravel()[window] + b) % n
+        canvas[window, n - 1 - rows, cols] = np.rint(t.data * scale[window])
+        img = RawImage(width=n, height=n, encoding="mono8", step=n)
+        for i, (step, ns) in enumerate(zip(t.steps.tolist(), meta.step_ns(t.steps).tolist(), strict=True)):
+            img.timestamp.FromNanoseconds(ns)
+            head = img.SerializeToString()  # + frame_id and data, encoded directly (one copy of the pixels less)
+            for k in range(m):
+                self._add(f"/activity/scale{k}", ns, b"".join((head, self._image_fields[k], canvas[i * m + k].data)))
+            ring = t.ring[i]
+            ring_peak = float(ring.max()) if ring.size else 0.0
+            self._add("/activity/peak", ns, json.dumps(
+                {"step": step, "peak": peaks[i].tolist(), "ring_peak": ring_peak}).encode())
+            self._add("/hd_ring", ns, self._ring_scene(ring, float(t.est_x[i]), float(t.est_y[i]), ns))
 
-    def _ring_scene(self, snap: Snapshot, ns: int) -> bytes:
-        """SceneUpdate: the ring's polar curve and its reference circle around the estimate."""
-        a = snap.ring.astype(np.float64)
+    def _ring_scene(self, ring: np.ndarray, x: float, y: float, ns: int) -> bytes:
+        """SceneUpdate: the ring's polar curve and its reference circle around the estimate ``(x, y)``."""
+        a = ring.astype(np.float64)
         n = a.size
         r0 = self._ring_radius
         if self._ring_trig is None or self._ring_trig[0].size != n + 1:
@@ -425,7 +418,7 @@ class McapSink:
         rad = r0 * (1.0 + 0.5 * np.append(a, a[:1]) / amax)
         curve = pb.points_blob(_POINTS, np.column_stack((rad * cos, rad * sin, np.zeros(n + 1))))
         self._ring_entity.timestamp.FromNanoseconds(ns)
-        self._ring_pose.position.x, self._ring_pose.position.y = snap.est_x, snap.est_y
+        self._ring_pose.position.x, self._ring_pose.position.y = x, y
         pose = pb.field_bytes(_LINE_POSE, self._ring_pose.SerializeToString())
         body = self._ring_entity.SerializeToString()
         body += pb.field_bytes(_LINES, self._ring_lines[0] + pose + curve)
@@ -469,19 +462,17 @@ def protobuf_schema(message: type[Message]) -> foxglove.Schema:
                            data=build_file_descriptor_set(message).SerializeToString())
 
 
-def _activity(snaps: tuple[Snapshot, ...]) -> bytes:
+def _activity(b: SnapshotBatch) -> bytes:
     """``mcan.ActivityBlock`` wire bytes: every snapshot of a block, exact float32, as packed
     arrays (:func:`decode_activity_block` unpacks it)."""
-    crops = [c for snap in snaps for c in snap.crops]
-    values = {"step": np.array([snap.step for snap in snaps], np.int64),
-              "row0": [c[0] for c in crops], "col0": [c[1] for c in crops],
-              "rows": [c[2].shape[0] for c in crops], "cols": [c[2].shape[1] for c in crops]}
-    head = pb.ActivityBlock(n_sheets=len(snaps[0].crops), ring_neurons=snaps[0].ring.size).SerializeToString()
+    values = {"step": b.steps, "row0": b.row0.ravel(), "col0": b.col0.ravel(), "rows": b.rows.ravel(),
+              "cols": b.cols.ravel()}
+    head = pb.ActivityBlock(n_sheets=b.n_sheets, ring_neurons=b.ring.shape[1]).SerializeToString()
     parts = [head]
     for name, typ in pb.ACTIVITY_FIELDS:
         parts.append(pb.packed(_ACT[name], np.asarray(values[name]), pb.STEP_DTYPES[typ]))
-    parts.append(pb.field_bytes(_ACT["data"], b"".join([c[2].astype("<f4", copy=False).tobytes() for c in crops])))
-    parts.append(pb.field_bytes(_ACT["ring"], np.stack([snap.ring for snap in snaps]).astype("<f4").tobytes()))
+    parts.append(pb.field_bytes(_ACT["data"], b.data.astype("<f4", copy=False).tobytes()))
+    parts.append(pb.field_bytes(_ACT["ring"], b.ring.astype("<f4", copy=False).tobytes()))
     return b"".join(parts)
 
 

@@ -12,7 +12,7 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -21,6 +21,9 @@ from mcan.drive import Drive
 from mcan.tracker import Tracker, TrackResult
 from pipeline.logs.settings import LogSettings
 from pipeline.records import provenance
+
+if TYPE_CHECKING:
+    from pipeline.logs.activity import SnapshotBatch
 
 __all__ = [
     "Event",
@@ -187,8 +190,9 @@ class StepBlock:
         ``(-pi, pi]`` (rad).
     wraps:
         Wraparound counters per pose and sheet (x, y), shape ``(n, n_scales, 2)``.
-    snapshots, events:
-        Snapshots taken in the block (``full`` level) and the scale switches / wraparounds.
+    activity, events:
+        The snapshots taken in the block (``full`` level; ``None`` without any), packed, and the
+        scale switches / wraparounds.
     """
 
     steps: NDArray[np.int64]
@@ -204,18 +208,26 @@ class StepBlock:
     error: NDArray[np.float64]
     heading_error: NDArray[np.float64]
     wraps: NDArray[np.int32]
-    snapshots: tuple[Snapshot, ...] = ()
+    activity: SnapshotBatch | None = None
     events: tuple[Event, ...] = ()
 
     def __len__(self) -> int:
         return int(self.steps.size)
 
+    @property
+    def snapshots(self) -> list[Snapshot]:
+        """The block's snapshots one by one (:meth:`SnapshotBatch.snapshots`)."""
+        return [] if self.activity is None else self.activity.snapshots()
+
     @classmethod
     def concat(cls, blocks: Sequence[StepBlock]) -> StepBlock:
         """One block holding every record of ``blocks`` (in order; at least one block)."""
-        arrays = [f.name for f in dataclasses.fields(cls) if f.name not in ("snapshots", "events")]
+        from pipeline.logs.activity import SnapshotBatch
+
+        arrays = [f.name for f in dataclasses.fields(cls) if f.name not in ("activity", "events")]
         out = {n: np.concatenate([getattr(b, n) for b in blocks]) for n in arrays}
-        return cls(**out, snapshots=tuple(s for b in blocks for s in b.snapshots),
+        batches = [b.activity for b in blocks if b.activity is not None]
+        return cls(**out, activity=SnapshotBatch.concat(batches) if batches else None,
                    events=tuple(e for b in blocks for e in b.events))
 
 

@@ -16,8 +16,8 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
-__all__ = ["FLOAT_CHANNELS", "blobs", "column", "geo_strips", "image_formats", "latlon", "scalars", "strings", "strips",
-           "vectors"]
+__all__ = ["FLOAT_CHANNELS", "blobs", "column", "geo_strips", "image_formats", "latlon", "packed_blobs", "scalars",
+           "strings", "strips", "vectors"]
 
 
 def _type(batch: Any) -> pa.DataType:
@@ -95,7 +95,15 @@ def blobs(arrays: Sequence[np.ndarray], dtype: Any) -> pa.Array:
     return pa.ListArray.from_arrays(pa.array(offsets), pa.array(data), type=_BLOB)
 
 
-def image_formats(shapes: Sequence[tuple[int, int]], dtype: Any) -> pa.Array:
+def packed_blobs(values: np.ndarray, sizes: np.ndarray) -> pa.Array:
+    """Image buffers of consecutive runs of ``values``: element ``i`` holds the next ``sizes[i]`` values' bytes."""
+    offsets = np.zeros(len(sizes) + 1, np.int32)
+    np.cumsum(np.asarray(sizes, np.int64) * values.itemsize, out=offsets[1:])
+    data = np.ascontiguousarray(values).view(np.uint8)
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(data), type=_BLOB)
+
+
+def image_formats(shapes: Sequence[tuple[int, int]] | np.ndarray, dtype: Any) -> pa.Array:
     """``ImageFormat`` of single-channel images of ``(rows, cols)`` shapes and float ``dtype``."""
     code = _CHANNEL_CODES[FLOAT_CHANNELS[np.dtype(dtype)]]
     hw = np.asarray(shapes, dtype=np.uint32).reshape(-1, 2)

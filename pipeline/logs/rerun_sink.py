@@ -50,8 +50,9 @@ built once per process (:func:`layout_file`).
 Colours (:data:`COLORS`) have a WCAG contrast ratio of at least 3 against the views and the
 label boxes of both of the viewer's themes (:data:`THEME_BACKGROUNDS`).
 Each block is sent as it arrives and the stream is flushed to the file at least every
-:data:`FLUSH_EVERY_S` seconds, so a killed run loses little (``python -m pipeline.logs
-repair`` completes the file).
+:data:`FLUSH_EVERY_S` seconds (and waited for every :data:`FLUSH_WAIT_EVERY_S` seconds, which
+also finds a writer that cannot write), so a killed run loses little (``python -m
+pipeline.logs repair`` completes the file).
 
 * ``/run`` (static) - the run description and its status (``running`` until the file is
   finished; ``ok``/``failed``/``interrupted``; ``cut short`` after a repair).
@@ -76,7 +77,8 @@ from mcan.drive import Drive
 from mcan.tracker import TrackResult
 from pipeline.logs import rerun_columns as rc
 from pipeline.logs import rerun_live
-from pipeline.logs.records import RunMeta, Snapshot, StepBlock, error_status, heading_deg, lonlat_transformer
+from pipeline.logs.activity import SnapshotBatch, cells
+from pipeline.logs.records import RunMeta, StepBlock, error_status, heading_deg, lonlat_transformer
 
 __all__ = ["COLORS", "FLIP", "PLOTS", "RERUN_VERSION", "SERIES", "THEME_BACKGROUNDS", "RerunSink", "blueprint",
            "check_rerun_version", "contrast_ratio", "grid", "map_zoom", "run_document", "torus_pieces"]
@@ -151,8 +153,12 @@ def _style(style: tuple[tuple[rr.ComponentDescriptor, Any], ...], rows: int) -> 
 #: The y-flip on every ``.../view`` entity (north up in Rerun's +y-down 2-D views).
 FLIP = [1.0, -1.0, 1.0]
 _COLORMAP: Literal["viridis"] = "viridis"
-#: A block is flushed to the file when this much wall time has passed since the last flush.
+#: A block is flushed to the file (the flush started, not waited for) when this much wall time
+#: has passed since the last flush ...
 FLUSH_EVERY_S = 0.2
+#: ... and waited for when this much has passed since the last wait (a wait spins a core until
+#: Rerun's writer thread has written everything, so it is not done at every flush).
+FLUSH_WAIT_EVERY_S = 2.0
 #: A flush that takes longer than this (s) raises instead of waiting: Rerun's file writer waits
 #: forever once its thread has died (a full disk), which would hang the worker.
 FLUSH_TIMEOUT_S = 30.0
@@ -359,7 +365,7 @@ class RerunSink:
         self._segments = 0
         self._chunks: list[Chunk] = []
         self._last_step = 0
-        self._flushed = time.perf_counter()
+        self._flushed = self._waited = time.perf_counter()
 
     # ----------------------------------------------------------------------------------------
     def on_start(self, meta: RunMeta, drive: Drive) -> None:
@@ -479,15 +485,18 @@ class RerunSink:
             first += len(series)
             self._put(entity, idx, rc.column(_D["scalars"], rc.scalars(cols), np.full(len(b), len(series))))
         self._events(b)
-        if b.snapshots:
-            self._snapshots(b.snapshots)
+        if b.activity is not None:
+            self._snapshots(b.activity)
         self._path_rows(b)
         rec.send_chunks(self._chunks)  # one call per block: cheaper than one per entity
         self._chunks = []
         self._last_step = int(b.steps[-1])
         now = time.perf_counter()
-        if now - self._flushed >= FLUSH_EVERY_S:  # on disk at most about this far behind
+        if now - self._waited >= FLUSH_WAIT_EVERY_S:  # written, or the writer is stuck (raises)
             rerun_live.flush(rec, FLUSH_TIMEOUT_S, meta.settings)
+            self._flushed = self._waited = now
+        elif now - self._flushed >= FLUSH_EVERY_S:  # on disk at most about this far behind
+            rerun_live.flush(rec, 0.0, meta.settings)
             self._flushed = now
 
     def _path_rows(self, b: StepBlock) -> None:
@@ -533,33 +542,47 @@ class RerunSink:
             marks[i, 0 if e.kind == "scale" else 1] = e.sheet
         self._put("/marks", idx, rc.column(_D["scalars"], rc.scalars(marks), np.full(len(b.events), 2)))
 
-    def _snapshots(self, snaps: tuple[Snapshot, ...]) -> None:
+    def _snapshots(self, t: SnapshotBatch) -> None:
         """The bump windows (cut into the pieces that lie inside the sheet: the sheet is a
-        torus), the ring's activity, its polar curve and the heading arrow."""
-        steps = np.array([s.step for s in snaps], np.int64)
+        torus, :func:`torus_pieces`), the ring's activity, its polar curve and the heading arrow."""
+        steps = t.steps
         idx = self._idx(steps)
-        for k in range(len(snaps[0].crops)):
-            pieces = [torus_pieces(s.crops[k], s.size) for s in snaps]
+        n, m = t.size, t.n_sheets
+        r0, c0, nr, nc = t.row0, t.col0, t.rows, t.cols
+        data, starts = t.by_sheet()
+        data = data.astype(self.dtype, copy=False)
+        heights = (np.minimum(nr, n - r0), np.maximum(0, r0 + nr - n))  # of the pieces (wr = 0, 1)
+        widths = (np.minimum(nc, n - c0), np.maximum(0, c0 + nc - n))
+        for k in range(m):
+            values = data[starts[k] : starts[k + 1]]  # sheet k's windows, snapshot by snapshot
+            if heights[1][:, k].any() or widths[1][:, k].any():  # a window runs across an edge: cut it
+                window, a, b = cells(nr[:, k], nc[:, k])
+                piece = 2 * ((r0[window, k] + a) >= n) + ((c0[window, k] + b) >= n)
+            else:
+                piece = None
             for p in range(PIECES):
-                here = np.array([ps[p] is not None for ps in pieces])
+                wr, wc = divmod(p, 2)
+                h, w = heights[wr][:, k], widths[wc][:, k]
+                here = (h > 0) & (w > 0)
                 # a row where the piece is, and where it was at the snapshot before (an empty row: cleared)
                 rows = here | np.concatenate(([self._pieces_shown.get((k, p), False)], here[:-1]))
                 self._pieces_shown[(k, p)] = bool(here[-1])
                 if not rows.any():
                     continue
-                have = [piece for ps in pieces if (piece := ps[p]) is not None]
                 lengths = here[rows].astype(np.int64)  # 0: no piece here (cleared)
-                corners = np.array([[c0, r0, 0.0] for r0, c0, _ in have], np.float32).reshape(-1, 3)
+                hw = np.column_stack((h[here], w[here]))
+                corners = np.column_stack((np.zeros(len(hw)) if wc else c0[here, k], np.zeros(len(hw)) if wr
+                                           else r0[here, k], np.zeros(len(hw))))
                 self._put(f"/activity/scale{k}/view/bump/{p}", idx if rows.all() else self._idx(steps[rows]),
-                          rc.column(_D["buffer"], rc.blobs([a for _, _, a in have], self.dtype), lengths),
-                          rc.column(_D["format"], rc.image_formats([a.shape for _, _, a in have], self.dtype),
-                                    lengths),
+                          rc.column(_D["buffer"], rc.packed_blobs(values if piece is None else values[piece == p],
+                                                                  hw[:, 0] * hw[:, 1]), lengths),
+                          rc.column(_D["format"], rc.image_formats(hw, self.dtype), lengths),
                           rc.column(_D["translation"], rc.vectors(corners), lengths))
-        rings = np.stack([s.ring for s in snaps]).astype(np.float32)
+        rings = t.ring
         start, window = _ring_windows(rings)
         self._put("/activity/ring", idx, rc.column(_D["buffer"], rc.blobs(list(window), np.float32)),
-                  rc.column(_D["format"], rc.image_formats([window.shape[1:]] * len(snaps), np.float32)),
-                  rc.column(_D["translation"], rc.vectors(np.column_stack((start, np.zeros((len(snaps), 2)))))))
+                  rc.column(_D["format"], rc.image_formats([window.shape[1:]] * len(t), np.float32)),
+                  rc.column(_D["translation"], rc.vectors(np.column_stack((start, np.zeros((len(t), 2)))))))
         n = rings.shape[1]
         theta = np.arange(n) * (2.0 * math.pi / n)
         peak = rings.max(axis=1, keepdims=True)
@@ -568,7 +591,7 @@ class RerunSink:
         drawn |= np.roll(drawn, 1, axis=1) | np.roll(drawn, -1, axis=1)
         pts = np.stack((radius * np.cos(theta), radius * np.sin(theta)), axis=-1)[drawn]
         self._put("/hd_ring/view/polar", idx, rc.column(_D["positions"], rc.vectors(pts), drawn.sum(axis=1)))
-        h = np.array([s.est_heading for s in snaps])
+        h = t.est_heading
         self._put("/hd_ring/view/heading", idx,
                   rc.column(_D["vectors"], rc.vectors(1.45 * np.column_stack((np.cos(h), np.sin(h))))))
 

@@ -1,0 +1,183 @@
+"""The snapshots of one block, packed: every bump window in one float32 array.
+
+A block of a run holds tens of snapshots of four sheets each. The sinks write them as packed
+arrays (MCAP ``/activity/values``), images (MCAP ``/activity/scale<k>``) and image buffers
+(Rerun ``/activity/scale<k>/view/bump/<p>``); built from a list of :class:`Snapshot` s that
+costs a Python call per window, more than the tracking of the block. :class:`SnapshotBatch`
+holds them as numpy arrays (built straight from the tracker's in-loop record,
+:meth:`SnapshotBatch.from_record`), and every sink works on whole arrays.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mcan.tracker import ActivityRecord, TrackResult
+from pipeline.logs.records import Snapshot
+
+__all__ = ["SnapshotBatch", "cells"]
+
+Ints = NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class SnapshotBatch:
+    """``S`` snapshots of ``K`` sheets, packed (the layout of the MCAP's ``mcan.ActivityBlock``).
+
+    Attributes
+    ----------
+    steps:
+        Steps completed at each snapshot, ``(S,)``.
+    row0, col0, rows, cols:
+        Per snapshot and sheet, the window ``(row0, col0, values)`` of :class:`Snapshot`
+        (``values`` of ``rows x cols`` cells; cell ``(i, j)`` is sheet cell
+        ``((row0 + i) % size, (col0 + j) % size)``), ``(S, K)``.
+    data:
+        Every window's values, float32, snapshot by snapshot, sheet by sheet, row by row.
+    ring:
+        Ring activity per neuron, float32, ``(S, ring_neurons)``.
+    est_x, est_y, est_heading:
+        Estimated pose at each snapshot (local frame, m; rad), ``(S,)``.
+    size:
+        Neurons per sheet axis.
+    """
+
+    steps: Ints
+    row0: Ints
+    col0: Ints
+    rows: Ints
+    cols: Ints
+    data: NDArray[np.float32]
+    ring: NDArray[np.float32]
+    est_x: NDArray[np.float64]
+    est_y: NDArray[np.float64]
+    est_heading: NDArray[np.float64]
+    size: int
+
+    def __len__(self) -> int:
+        return int(self.steps.size)
+
+    @property
+    def n_sheets(self) -> int:
+        return int(self.row0.shape[1])
+
+    @property
+    def offsets(self) -> Ints:
+        """Start of each window in :attr:`data` (snapshot-major), and the end: ``(S * K + 1,)``."""
+        out = np.zeros(self.rows.size + 1, np.int64)
+        np.cumsum((self.rows * self.cols).ravel(), out=out[1:])
+        return out
+
+    # ----------------------------------------------------------------------------------------
+    @classmethod
+    def from_snapshots(cls, snaps: Sequence[Snapshot]) -> SnapshotBatch:
+        """Pack ``snaps`` (at least one)."""
+        crops = [c for s in snaps for c in s.crops]
+        shape = (len(snaps), len(snaps[0].crops))
+        box = np.array([(r0, c0, *a.shape) for r0, c0, a in crops], np.int64).reshape(*shape, 4)
+        data = np.concatenate([a.astype(np.float32, copy=False).ravel() for _, _, a in crops])
+        return cls(np.array([s.step for s in snaps], np.int64), box[..., 0], box[..., 1], box[..., 2], box[..., 3],
+                   data, np.stack([s.ring for s in snaps]).astype(np.float32, copy=False),
+                   np.array([s.est_x for s in snaps]), np.array([s.est_y for s in snaps]),
+                   np.array([s.est_heading for s in snaps]), int(snaps[0].size))
+
+    @classmethod
+    def from_record(cls, rec: ActivityRecord, poses: TrackResult, first_step: int, origin: tuple[float, float],
+                    size: int) -> SnapshotBatch | None:
+        """The snapshots of a tracker's in-loop record, each sheet cut to its bump's support box
+        (as :func:`pipeline.logs.driver.recorded_snapshots` cuts them); ``None`` when a bump
+        outgrew the window (the caller cuts those from the whole sheets).
+
+        ``poses`` holds the estimates from step ``first_step`` on (index 0 = that step).
+        """
+        if rec.whole or len(rec) == 0:
+            return None
+        win = rec.windows.shape[2]
+        box, corner = rec.boxes, rec.corners
+        dr, dc = (box[..., 0] - corner[..., 0]) % size, (box[..., 2] - corner[..., 1]) % size
+        nr, nc = box[..., 1], box[..., 3]
+        if np.any(dr + nr > win) or np.any(dc + nc > win):
+            return None
+        cells = np.arange(win)
+        in_rows = (cells >= dr[..., None]) & (cells < (dr + nr)[..., None])
+        in_cols = (cells >= dc[..., None]) & (cells < (dc + nc)[..., None])
+        data = rec.windows[in_rows[..., :, None] & in_cols[..., None, :]]  # C order: snapshot, sheet, row, column
+        j = rec.steps - first_step
+        ox, oy = origin
+        return cls(rec.steps.astype(np.int64), box[..., 0] % size, box[..., 2] % size, nr.astype(np.int64),
+                   nc.astype(np.int64), data, rec.ring, poses.x[j] - ox, poses.y[j] - oy,
+                   np.asarray(poses.heading[j], np.float64), size)
+
+    @classmethod
+    def concat(cls, batches: Sequence[SnapshotBatch]) -> SnapshotBatch:
+        """One batch of every snapshot of ``batches`` (in order; at least one)."""
+        if len(batches) == 1:
+            return batches[0]
+        cat = {name: np.concatenate([getattr(b, name) for b in batches])
+               for name in ("steps", "row0", "col0", "rows", "cols", "data", "ring", "est_x", "est_y", "est_heading")}
+        return cls(**cat, size=batches[0].size)
+
+    def select(self, keep: NDArray[np.bool_]) -> SnapshotBatch | None:
+        """The snapshots where ``keep`` (``(S,)``) is true, or ``None`` if none is."""
+        if not keep.any():
+            return None
+        if keep.all():
+            return self
+        off = self.offsets.reshape(-1)
+        own = np.repeat(np.repeat(keep, self.n_sheets), np.diff(off))
+        return SnapshotBatch(self.steps[keep], self.row0[keep], self.col0[keep], self.rows[keep], self.cols[keep],
+                             self.data[own], self.ring[keep], self.est_x[keep], self.est_y[keep],
+                             self.est_heading[keep], self.size)
+
+    # ----------------------------------------------------------------------------------------
+    def snapshots(self) -> list[Snapshot]:
+        """The batch as :class:`Snapshot` s (windows are views of :attr:`data`)."""
+        off, k = self.offsets, self.n_sheets
+        out = []
+        for i, step in enumerate(self.steps.tolist()):
+            crops = tuple((int(self.row0[i, s]), int(self.col0[i, s]),
+                           self.data[off[i * k + s] : off[i * k + s + 1]].reshape(int(self.rows[i, s]),
+                                                                                  int(self.cols[i, s])))
+                          for s in range(k))
+            out.append(Snapshot(step, crops, self.ring[i], self.size, float(self.est_x[i]), float(self.est_y[i]),
+                                float(self.est_heading[i])))
+        return out
+
+    def peaks(self) -> NDArray[np.float32]:
+        """Largest value of each window (0 for an empty one), ``(S, K)``."""
+        sizes = (self.rows * self.cols).ravel()
+        out = np.zeros(sizes.size, np.float32)
+        full = sizes > 0
+        if full.any():
+            out[full] = np.maximum.reduceat(self.data, self.offsets[:-1][full])
+        return out.reshape(self.rows.shape)
+
+    def cells(self) -> tuple[Ints, Ints, Ints]:
+        """Per value of :attr:`data`: its window (``snapshot * K + sheet``) and its row and column
+        within the window."""
+        return cells(self.rows.ravel(), self.cols.ravel())
+
+    def by_sheet(self) -> tuple[NDArray[np.float32], Ints]:
+        """:attr:`data` sheet by sheet (then snapshot by snapshot, row by row), and where each
+        sheet's values start, ``(K + 1,)``."""
+        sizes = (self.rows * self.cols).T.ravel()  # windows sheet-major
+        starts = self.offsets[:-1].reshape(self.rows.shape).T.ravel()
+        ends = np.cumsum(sizes)
+        order = np.repeat(starts - (ends - sizes), sizes) + np.arange(int(ends[-1]) if ends.size else 0)
+        sheet_starts = np.concatenate(([0], ends.reshape(self.n_sheets, -1)[:, -1]))
+        return self.data[order], sheet_starts
+
+
+def cells(rows: Ints, cols: Ints) -> tuple[Ints, Ints, Ints]:
+    """Per value of consecutive row-major windows of ``rows x cols`` cells: its window (index
+    into ``rows``) and its row and column within the window."""
+    sizes = rows * cols
+    window = np.repeat(np.arange(sizes.size), sizes)
+    first = np.cumsum(sizes) - sizes
+    local = np.arange(int(sizes.sum())) - np.repeat(first, sizes)
+    width = cols[window]
+    return window, local // width, local % width

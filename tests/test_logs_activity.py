@@ -1,0 +1,78 @@
+"""Packed snapshots (pipeline.logs.activity.SnapshotBatch): the same windows as the snapshots
+cut one by one, on a run whose bumps cross the sheets' edges."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mcan.tracker import Tracker, TrackerConfig
+from pipeline.logs.activity import SnapshotBatch, cells
+from pipeline.logs.driver import recorded_snapshots
+from pipeline.logs.records import place
+
+
+@pytest.fixture(scope="module")
+def recorded() -> tuple:
+    """A 32 x 32 multiscale run whose finest bump wraps around its sheet many times."""
+    cfg = TrackerConfig.multiscale(size=32)
+    rng = np.random.default_rng(5)
+    v = np.abs(rng.normal(1.5, 0.6, 300))
+    w = rng.normal(0.0, 0.1, 300)
+    tr = Tracker(cfg)
+    rec = tr.run_recorded(v, w, every=3, window=16)
+    assert rec.error is None and not rec.activity.whole
+    return rec, cfg.size
+
+
+def test_packed_windows_are_the_snapshots(recorded: tuple) -> None:
+    rec, size = recorded
+    origin = (0.25, -1.0)
+    one_by_one = recorded_snapshots(rec.activity, rec.result, 0, origin, size)
+    packed = SnapshotBatch.from_record(rec.activity, rec.result, 0, origin, size)
+    assert packed is not None and len(packed) == len(one_by_one) == 100
+    wrapped = 0
+    for a, b in zip(packed.snapshots(), one_by_one, strict=True):
+        assert (a.step, a.est_x, a.est_y, a.est_heading) == (b.step, b.est_x, b.est_y, b.est_heading)
+        np.testing.assert_array_equal(a.ring, b.ring)
+        for k, ((r0, c0, x), (s0, d0, y)) in enumerate(zip(a.crops, b.crops, strict=True)):
+            assert (r0, c0) == (s0, d0) and x.shape == y.shape and x.size > 0
+            np.testing.assert_array_equal(x, y)
+            wrapped += r0 + x.shape[0] > size or c0 + x.shape[1] > size
+            np.testing.assert_array_equal(place(a.crops[k], size), b.full(k))
+    assert wrapped > 10  # the test covers windows across the edges
+    np.testing.assert_array_equal(packed.peaks(), np.array([s.peaks for s in one_by_one], np.float32))
+    again = SnapshotBatch.from_snapshots(one_by_one)
+    for name in ("steps", "row0", "col0", "rows", "cols", "data", "ring", "est_x", "est_y", "est_heading"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(packed, name))
+
+
+def test_select_concat_and_sheet_order(recorded: tuple) -> None:
+    rec, size = recorded
+    packed = SnapshotBatch.from_record(rec.activity, rec.result, 0, (0.0, 0.0), size)
+    assert packed is not None
+    keep = packed.steps % 2 == 0
+    part = packed.select(keep)
+    assert part is not None and part.steps.tolist() == packed.steps[keep].tolist()
+    chosen = [s for s, k in zip(packed.snapshots(), keep, strict=True) if k]
+    for a, b in zip(part.snapshots(), chosen, strict=True):
+        for (_, _, x), (_, _, y) in zip(a.crops, b.crops, strict=True):
+            np.testing.assert_array_equal(x, y)
+    assert packed.select(np.zeros(len(packed), bool)) is None
+    both = SnapshotBatch.concat([part, packed.select(~keep)])  # type: ignore[list-item]
+    assert sorted(both.steps.tolist()) == packed.steps.tolist() and both.data.size == packed.data.size
+    data, starts = packed.by_sheet()
+    snaps = packed.snapshots()
+    for k in range(packed.n_sheets):
+        expect = np.concatenate([s.crops[k][2].ravel() for s in snaps])
+        np.testing.assert_array_equal(data[starts[k] : starts[k + 1]], expect)
+    window, a, b = cells(np.array([2, 1]), np.array([3, 2]))
+    assert window.tolist() == [0] * 6 + [1] * 2 and a.tolist() == [0, 0, 0, 1, 1, 1, 0, 0]
+    assert b.tolist() == [0, 1, 2, 0, 1, 2, 0, 1]
+
+
+def test_bump_larger_than_window_is_left_to_the_cut_one_by_one() -> None:
+    tr = Tracker(TrackerConfig.multiscale(size=32))
+    rec = tr.run_recorded(np.full(20, 1.0), np.zeros(20), every=5, window=3)
+    assert rec.activity.whole
+    assert SnapshotBatch.from_record(rec.activity, rec.result, 0, (0.0, 0.0), 32) is None
