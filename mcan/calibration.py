@@ -688,22 +688,33 @@ def _lag_table(net: _Sheet, h: float) -> tuple[FloatArray, float]:
     """Start lags (neurons) for commands ``(i h, j h)`` (:attr:`Transients.lag`) and the build-up rate.
 
     Each pair ``i <= j`` is driven from the settled bump for :data:`LAG_STEPS` steps and fitted
-    by :func:`_fit_lag`; the square sheet's symmetry gives ``(j, i)``. The rate is the median
-    of the fits whose lag is at least a quarter of the largest (where it is well defined).
+    by :func:`_fit_lag` with a rate of its own; the square sheet's symmetry gives ``(j, i)``.
+    The sheet's rate is the median of the fits whose lag is at least a quarter of the largest
+    (where the rate is well defined) and whose rate is above the smallest tried; every pair is
+    then fitted again with that rate. A build-up slower than a fifth of the measured steps
+    (time constant) is not over within them and cannot be told from a steady gain error: no lag
+    is measured then (zeros, rate 0).
     """
     n = LAG_CELLS
-    lag = np.zeros((n + 1, n + 1))
+    runs: list[tuple[int, int, FloatArray]] = []
     fits: list[tuple[float, float]] = []
     for i in range(n + 1):
         for j in range(max(i, 1), n + 1):
             x, bb = net.start()
             err = net.drive(x, bb, i * h, j * h, LAG_STEPS, LAG_STEPS)
             lags, r, _ = _fit_lag(err, (i * h, j * h), BUILD_RATES)
-            lag[i, j], lag[j, i] = (lags[0], lags[1]) if i != j else (lags.mean(), lags.mean())
+            runs.append((i, j, err))
             fits.append((r, float(np.abs(lags).max())))
     big = max(size for _, size in fits)
-    rates = [r for r, size in fits if size >= 0.25 * big]
-    return lag, float(np.median(rates)) if big > 0 else 0.0
+    rates = [r for r, size in fits if size >= 0.25 * big and r > BUILD_RATES[0]]
+    build = float(np.median(rates)) if big > 0 and rates else 0.0
+    lag = np.zeros((n + 1, n + 1))
+    if build < 5.0 / LAG_STEPS:
+        return lag, 0.0
+    for i, j, err in runs:
+        lags = _fit_lag(err, (i * h, j * h), np.array([build]))[0]
+        lag[i, j], lag[j, i] = (lags[0], lags[1]) if i != j else (lags.mean(), lags.mean())
+    return lag, build
 
 
 def _relax_rate(net: _Sheet, lag: FloatArray, h: float, build: float) -> float:
