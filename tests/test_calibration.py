@@ -144,3 +144,14 @@ def test_the_transients_are_measured_on_the_network(shipped: Tracker) -> None:
     plain = Tracker(TrackerConfig.multiscale(sheet=shipped.config.sheet, ring=shipped.config.ring,
                                              compensate_gain=False))
     assert not plain.sheet_transients.valid
+
+
+def test_a_build_up_too_slow_to_measure_is_not_corrected() -> None:
+    """The hand-set default sheet's moving shape builds up over more than a fifth of the 300
+    measured steps, where a start lag cannot be told from a gain error: no lag is made up for
+    (its drift still is)."""
+    from mcan.tracker import DEFAULT_SHEET
+
+    t = measure_transients(DEFAULT_SHEET, size=40, max_command=3.75, fine_to=1.25)
+    assert t.valid and t.build == 0.0 and np.all(t.lag == 0.0)
+    assert np.abs(t.drift).max() > 1e-5
