@@ -50,9 +50,8 @@ built once per process (:func:`layout_file`).
 Colours (:data:`COLORS`) have a WCAG contrast ratio of at least 3 against the views and the
 label boxes of both of the viewer's themes (:data:`THEME_BACKGROUNDS`).
 Each block is sent as it arrives and the stream is flushed to the file at least every
-:data:`FLUSH_EVERY_S` seconds (and waited for every :data:`FLUSH_WAIT_EVERY_S` seconds, which
-also finds a writer that cannot write), so a killed run loses little (``python -m
-pipeline.logs repair`` completes the file).
+:data:`FLUSH_EVERY_S` seconds, so a killed run loses little (``python -m pipeline.logs
+repair`` completes the file).
 
 * ``/run`` (static) - the run description and its status (``running`` until the file is
   finished; ``ok``/``failed``/``interrupted``; ``cut short`` after a repair).
@@ -153,12 +152,8 @@ def _style(style: tuple[tuple[rr.ComponentDescriptor, Any], ...], rows: int) -> 
 #: The y-flip on every ``.../view`` entity (north up in Rerun's +y-down 2-D views).
 FLIP = [1.0, -1.0, 1.0]
 _COLORMAP: Literal["viridis"] = "viridis"
-#: A block is flushed to the file (the flush started, not waited for) when this much wall time
-#: has passed since the last flush ...
+#: A block is flushed to the file when this much wall time has passed since the last flush.
 FLUSH_EVERY_S = 0.2
-#: ... and waited for when this much has passed since the last wait (a wait spins a core until
-#: Rerun's writer thread has written everything, so it is not done at every flush).
-FLUSH_WAIT_EVERY_S = 2.0
 #: A flush that takes longer than this (s) raises instead of waiting: Rerun's file writer waits
 #: forever once its thread has died (a full disk), which would hang the worker.
 FLUSH_TIMEOUT_S = 30.0
@@ -365,7 +360,7 @@ class RerunSink:
         self._segments = 0
         self._chunks: list[Chunk] = []
         self._last_step = 0
-        self._flushed = self._waited = time.perf_counter()
+        self._flushed = time.perf_counter()
 
     # ----------------------------------------------------------------------------------------
     def on_start(self, meta: RunMeta, drive: Drive) -> None:
@@ -492,11 +487,8 @@ class RerunSink:
         self._chunks = []
         self._last_step = int(b.steps[-1])
         now = time.perf_counter()
-        if now - self._waited >= FLUSH_WAIT_EVERY_S:  # written, or the writer is stuck (raises)
+        if now - self._flushed >= FLUSH_EVERY_S:  # on disk at most about this far behind
             rerun_live.flush(rec, FLUSH_TIMEOUT_S, meta.settings)
-            self._flushed = self._waited = now
-        elif now - self._flushed >= FLUSH_EVERY_S:  # on disk at most about this far behind
-            rerun_live.flush(rec, 0.0, meta.settings)
             self._flushed = now
 
     def _path_rows(self, b: StepBlock) -> None:
