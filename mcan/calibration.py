@@ -653,7 +653,7 @@ def _fit_lag(err: FloatArray, disp: tuple[float, float], rates: FloatArray) -> t
 #: cells of the lag table along each axis (commands every ``fine_to / LAG_CELLS``), the build-up
 #: rates tried, the stops (steps) of the relaxation measurement, the phases of the drift table
 #: (0 to 0.5) and its warm-up and measured steps.
-LAG_STEPS, LAG_CELLS = 300, 12
+LAG_STEPS, LAG_CELLS = 200, 8
 BUILD_RATES = np.geomspace(0.005, 0.3, 24)
 RELAX_STOPS = (0, 5, 10, 20, 40, 80, 160)
 DRIFT_PHASES, DRIFT_WARMUP, DRIFT_STEPS = 5, 100, 100
@@ -691,8 +691,8 @@ def _lag_table(net: _Sheet, h: float) -> tuple[FloatArray, float]:
     by :func:`_fit_lag` with a rate of its own; the square sheet's symmetry gives ``(j, i)``.
     The sheet's rate is the median of the fits whose lag is at least a quarter of the largest
     (where the rate is well defined) and whose rate is above the smallest tried; every pair is
-    then fitted again with that rate. A build-up slower than a fifth of the measured steps
-    (time constant) is not over within them and cannot be told from a steady gain error: no lag
+    then fitted again with that rate. A build-up whose time constant is more than a quarter of
+    the measured steps is not over within them and cannot be told from a steady gain error: no lag
     is measured then (zeros, rate 0).
     """
     n = LAG_CELLS
@@ -709,7 +709,7 @@ def _lag_table(net: _Sheet, h: float) -> tuple[FloatArray, float]:
     rates = [r for r, size in fits if size >= 0.25 * big and r > BUILD_RATES[0]]
     build = float(np.median(rates)) if big > 0 and rates else 0.0
     lag = np.zeros((n + 1, n + 1))
-    if build < 5.0 / LAG_STEPS:
+    if build < 4.0 / LAG_STEPS:
         return lag, 0.0
     for i, j, err in runs:
         lags = _fit_lag(err, (i * h, j * h), np.array([build]))[0]

@@ -131,7 +131,7 @@ def test_the_transients_are_measured_on_the_network(shipped: Tracker) -> None:
     sheet itself, are large enough to matter, have the sheet's symmetries, and are measured
     once per parameter set; a tracker without gain compensation has none."""
     t = shipped.sheet_transients
-    assert t.valid and t.lag.shape == (13, 13) and t.lag_step == pytest.approx(1.25 / 12)
+    assert t.valid and t.lag.shape == (9, 9) and t.lag_step == pytest.approx(1.25 / 8)
     assert np.all(t.lag[0, :] == 0.0)  # an axis that does not move does not lag
     assert np.abs(t.lag[:, 0]).max() > 5e-3  # several mm on the 1 m sheet, cm on the coarser ones
     assert 1 / 100 < t.build < 1 / 10 and 1 / 100 < t.relax < 1 / 10  # tens of steps
@@ -147,9 +147,9 @@ def test_the_transients_are_measured_on_the_network(shipped: Tracker) -> None:
 
 
 def test_a_build_up_too_slow_to_measure_is_not_corrected() -> None:
-    """The hand-set default sheet's moving shape builds up over more than a fifth of the 300
-    measured steps, where a start lag cannot be told from a gain error: no lag is made up for
-    (its drift still is)."""
+    """The hand-set default sheet's moving shape builds up with a time constant of more than a
+    quarter of the 200 measured steps, where a start lag cannot be told from a gain error: no
+    lag is made up for (its drift still is)."""
     from mcan.tracker import DEFAULT_SHEET
 
     t = measure_transients(DEFAULT_SHEET, size=40, max_command=3.75, fine_to=1.25)
