@@ -11,7 +11,9 @@ tracker alone (``tracker.run`` on the whole drive), snapshot every 10 steps: ``f
 interleaved, and the best time is kept (a shared 2-core machine; the median is printed too).
 The sinks write in their own thread while the tracker tracks, so the wall time counts what
 the second core hides; the process CPU time (all threads: the writer, Rerun's encoder) is
-reported beside it as ``cpu ratio``.
+reported beside it as ``cpu ratio``. ``logging_busy_core_slowdown`` says how far the second core
+is a core of its own: the tracker's time while another process keeps a core busy, over its time
+alone (where it is well above 1 the sinks' work adds to the wall time nearly in full).
 Writes ``outputs/bench/logging.json`` and merges ``logging_overhead_full``,
 ``logging_overhead_light`` and the file sizes into ``outputs/bench/bench.json`` (other keys
 are kept).
@@ -125,6 +127,36 @@ def measure(repeats: int, k: int, config: TrackerConfig) -> dict[str, dict[str, 
     return rows
 
 
+def busy_core_slowdown(config: TrackerConfig, repeats: int) -> float:
+    """The tracker's best time while another process keeps a core busy (a pure-Python loop),
+    over its best time alone: how much the machine's second core is a core of its own. The
+    sinks write beside the tracker, so on a machine where this is well above 1 their work adds
+    to the wall time nearly in full."""
+    import subprocess
+
+    drive = load_kitti_drive(KITTI)
+    tracker = Tracker(config, x0=drive.x[0], y0=drive.y[0], heading0=drive.heading[0])
+
+    def best() -> float:
+        times = []
+        for _ in range(max(1, repeats)):
+            tracker.reset(x0=drive.x[0], y0=drive.y[0], heading0=drive.heading[0])
+            t0 = time.perf_counter()
+            tracker.run(drive.v, drive.w)
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    alone = best()
+    spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.3)
+        busy = best()
+    finally:
+        spinner.kill()  # by its PID
+        spinner.wait()
+    return busy / alone
+
+
 def merge_bench(keys: dict[str, Any]) -> None:
     """Merge ``keys`` into ``outputs/bench/bench.json``, keeping every other key."""
     path = OUT / "bench.json"
@@ -145,6 +177,7 @@ def main() -> int:
     load_before = os.getloadavg()
     rows = measure(args.repeats, args.snapshot_every, config)
     load = [round(x, 2) for x in (*load_before, *os.getloadavg())]
+    slowdown = busy_core_slowdown(config, args.repeats)
     n = int(rows["off"]["n_steps"])
     print(f"KITTI 00: {n} steps, shipped multiscale tracker ({network}), snapshot every {args.snapshot_every} steps, "
           f"best of {args.repeats}; "
@@ -165,7 +198,9 @@ def main() -> int:
         "logging_light_rrd_mb": rows["light"]["rrd_mb"],
         "logging_tracker_alone_ms": rows["off"]["best_s"] * 1e3,
         "logging_snapshot_every": args.snapshot_every,
+        "logging_busy_core_slowdown": slowdown,
     }
+    print(f"tracker with the other core busy: {slowdown:.2f} x its time alone (1.00 = a second core of its own)")
     for level, target in TARGETS.items():
         got = rows[level]["ratio"]
         print(f"logging_overhead_{level} = {got:.2f} (target <= {target}: {'met' if got <= target else 'NOT met'})")

@@ -33,9 +33,17 @@ from pipeline.logs.writer import SinkThread, switch_interval
 
 __all__ = ["MCAP_NAME", "RRD_NAME", "signals_deferred", "take_snapshot", "track_with_logs", "window_size"]
 
-#: Steps of a run's last block: it is written while nothing else is left to do, so it is kept
-#: short (the block before it is written while it is tracked).
+#: Fewest poses of a block before the run's last one (see :func:`block_limit`).
 TAIL_STEPS = 128
+
+
+def block_limit(remaining: int) -> int:
+    """Most poses of the next block when ``remaining`` poses are left to hand over:
+    :data:`BLOCK_STEPS`, but at most half of what is left (at least :data:`TAIL_STEPS`). The
+    blocks shrink towards the end of a run, so each is written while the next, half as long, is
+    tracked, and little is left to write once tracking ends (the last block, under
+    :data:`TAIL_STEPS` poses)."""
+    return min(BLOCK_STEPS, max(TAIL_STEPS, remaining // 2))
 MCAP_NAME = "run.mcap"
 RRD_NAME = "run.rrd"
 
@@ -234,9 +242,9 @@ class _Stream:
                         scale_index=np.concatenate(self.scale), wraps=np.concatenate(self.wraps))
         return r if self.stop_at is None else _head(r, self.stop_at)
 
-    def due(self, seconds: float = FLUSH_SECONDS) -> bool:
-        """Whether :data:`BLOCK_STEPS` poses wait, or ``seconds`` of wall time passed since the last block."""
-        return self.n_poses - self.sent_poses >= BLOCK_STEPS or time.perf_counter() - self.last_send >= seconds
+    def due(self, seconds: float = FLUSH_SECONDS, limit: int = BLOCK_STEPS) -> bool:
+        """Whether ``limit`` poses wait, or ``seconds`` of wall time passed since the last block."""
+        return self.n_poses - self.sent_poses >= limit or time.perf_counter() - self.last_send >= seconds
 
     def next_block(self) -> Callable[[], StepBlock] | None:
         """The poses (and snapshots) not yet handed over, as a function that builds their
@@ -403,18 +411,16 @@ class _LoggedRun:
             by_rate = self.recorded or not settings.snapshots  # else one snapshot interval per call
             while lo < total:
                 size = _segment_length(settings, rate, self.recorded)
-                last_but_one = False
-                if by_rate:  # fill the block up to BLOCK_STEPS poses not yet handed over
-                    size = max(1, min(size, BLOCK_STEPS - (stream.n_poses - stream.sent_poses)))
-                    if lo + size >= total and total - lo > 2 * TAIL_STEPS:  # end on a short block
-                        size, last_but_one = total - lo - TAIL_STEPS, True
+                limit = block_limit(total - stream.sent_poses) if by_rate else BLOCK_STEPS
+                if by_rate:  # fill the block up to its limit of poses not yet handed over
+                    size = max(1, min(size, limit - (stream.n_poses - stream.sent_poses)))
                 hi = min(lo + size, total)
                 t0 = time.perf_counter()
                 self._block(lo, hi)
                 rate = (hi - lo) / max(time.perf_counter() - t0, 1e-9)
                 lo = hi
                 writer.check()
-                if last_but_one or stream.due(FLUSH_SECONDS / 2 if by_rate else FLUSH_SECONDS):
+                if stream.due(FLUSH_SECONDS / 2 if by_rate else FLUSH_SECONDS, limit):
                     self.deliver()
                 elif writer.is_started:
                     self.show()

@@ -321,6 +321,61 @@ def _range(meta: RunMeta) -> float:
     return float(meta.extra.get("activity_peak") or 0.0) * 1.25 or 1.0
 
 
+def _static_chunk(entity: str, *archetypes: Any) -> Chunk:
+    """``archetypes`` as one static chunk of ``entity`` (what ``log(entity, *archetypes, static=True)`` logs)."""
+    columns = []
+    for archetype in archetypes:
+        for batch in archetype.as_component_batches():
+            array = batch.as_arrow_array()
+            columns.append(rc.column(batch.component_descriptor(), array, [len(array)]))
+    return Chunk.from_columns(entity, [], columns)
+
+
+@functools.lru_cache(maxsize=16)
+def _static_chunks(snapshots: bool, n: int, hi: float, n_sheets: int, ring_peak: float) -> tuple[Chunk, ...]:
+    """What every recording of a model holds statically besides its drive: the plots' styles and,
+    with snapshots, the sheets' frames, colour bars and styles and the ring's drawing. Built once
+    per process (the archetypes' converters cost more than the sending)."""
+    out = [_static_chunk(entity, rr.SeriesLines(names=list(names), colors=[COLORS[c] for c in colors]))
+           for entity, _, _, names, colors in PLOTS]
+    out.append(_static_chunk("/marks", rr.SeriesPoints(
+        names=["scale switch", "wraparound (sheet)"], colors=[COLORS["switch"], COLORS["wrap"]],
+        markers=["up", "cross"], marker_sizes=[5.0, 6.0])))
+    if not snapshots:
+        return tuple(out)
+    bar = np.linspace(0.0, hi, 64, dtype=np.float32).reshape(64, 1)
+    shade: dict[str, Any] = {"colormap": _COLORMAP, "depth_range": [0.0, hi], "meter": 1.0}
+    parts: dict[str, list[Any]] = {  # the same for every sheet
+        "": [rr.Transform3D(scale=FLIP)],
+        "/sheet": [rr.Boxes2D(mins=[[0.0, 0.0]], sizes=[[n, n]], colors=[COLORS["outline"]], radii=[-1.0])],
+        **{f"/bump/{p}": [rr.DepthImage.from_fields(**shade, draw_order=-5.0)] for p in range(PIECES)},
+        "/colorbar": [rr.DepthImage(bar, **shade),
+                      rr.Transform3D(translation=[n + 3.0, 0.0, 0.0], scale=[4.0, n / 64.0, 1.0])],
+        "/labels": [rr.Points2D([[n + 13.0, 1.0], [n + 13.0, n - 1.0]], radii=[0.0], labels=["0", f"{hi:.3g}"],
+                                colors=[COLORS["label"]])],
+        # the sheet's zero colour: one zero pixel, stretched over the sheet
+        "/background": [rr.DepthImage(np.zeros((1, 1), np.float32), **shade, draw_order=-30.0),
+                        rr.Transform3D(scale=[n, n, 1.0])],
+    }
+    out += [_static_chunk(f"/activity/scale{k}/view{path}", *archetypes)
+            for k in range(n_sheets) for path, archetypes in parts.items()]
+    theta = np.linspace(0.0, 2.0 * math.pi, 361)
+    out += [
+        _static_chunk("/hd_ring/view", rr.Transform3D(scale=FLIP)),
+        _static_chunk("/hd_ring/view/reference", rr.LineStrips2D(
+            [np.column_stack((np.cos(theta), np.sin(theta)))], colors=[COLORS["outline"]], radii=[-1.5],
+            draw_order=40.0)),  # above the curve
+        _static_chunk("/hd_ring/view/compass", rr.Points2D(
+            [[1.7, 0.0], [0.0, 1.7], [-1.7, 0.0], [0.0, -1.7]], radii=[0.0],
+            labels=["E 0°", "N 90°", "W 180°", "S 270°"], colors=[COLORS["label"]])),
+        _static_chunk("/hd_ring/view/polar", rr.Points2D.from_fields(colors=[COLORS["estimate"]], radii=[-2.0])),
+        _static_chunk("/hd_ring/view/heading", rr.Arrows2D.from_fields(colors=[COLORS["estimate"]], radii=[-1.5])),
+        _static_chunk("/activity/ring", rr.DepthImage.from_fields(
+            colormap=_COLORMAP, depth_range=[0.0, ring_peak * 1.25], meter=1.0)),
+    ]
+    return tuple(out)
+
+
 def run_document(meta: RunMeta, status: dict[str, str]) -> str:
     """Markdown description of the run (``/run``)."""
     info = {
@@ -392,13 +447,8 @@ class RerunSink:
                                                          colors=[COLORS["truth"]], radii=[-2.0]), static=True)
             rec.log("/geo/position", rr.GeoPoints.from_fields(colors=[COLORS["truth"], COLORS["estimate"]],
                                                               radii=[-6.0, -6.0]), static=True)
-        for entity, _, _, names, colors in PLOTS:
-            rec.log(entity, rr.SeriesLines(names=list(names), colors=[COLORS[c] for c in colors]), static=True)
-        rec.log("/marks", rr.SeriesPoints(names=["scale switch", "wraparound (sheet)"],
-                                          colors=[COLORS["switch"], COLORS["wrap"]], markers=["up", "cross"],
-                                          marker_sizes=[5.0, 6.0]), static=True)
-        if meta.settings.snapshots:
-            self._static_sheets(rec, meta)
+        ring_peak = float(meta.extra.get("ring_peak") or 1.0)
+        rec.send_chunks(_static_chunks(meta.settings.snapshots, meta.size, _range(meta), len(meta.scales), ring_peak))
 
     @staticmethod
     def _static_world(rec: rr.RecordingStream, extent: tuple[float, float, float, float]) -> None:
@@ -415,41 +465,6 @@ class RerunSink:
         rec.log("/world/view/position", rr.Points2D.from_fields(
             colors=[COLORS["truth"], COLORS["estimate"]], radii=[-7.0, -7.0], draw_order=30.0,
             labels=["truth", "estimate"], show_labels=False), static=True)
-
-    def _static_sheets(self, rec: rr.RecordingStream, meta: RunMeta) -> None:
-        n, hi = meta.size, _range(meta)
-        bar = np.linspace(0.0, hi, 64, dtype=np.float32).reshape(64, 1)
-        shade: dict[str, Any] = {"colormap": _COLORMAP, "depth_range": [0.0, hi], "meter": 1.0}
-        parts: dict[str, list[Any]] = {  # the same for every sheet: built once
-            "": [rr.Transform3D(scale=FLIP)],
-            "/sheet": [rr.Boxes2D(mins=[[0.0, 0.0]], sizes=[[n, n]], colors=[COLORS["outline"]], radii=[-1.0])],
-            **{f"/bump/{p}": [rr.DepthImage.from_fields(**shade, draw_order=-5.0)] for p in range(PIECES)},
-            "/colorbar": [rr.DepthImage(bar, **shade),
-                          rr.Transform3D(translation=[n + 3.0, 0.0, 0.0], scale=[4.0, n / 64.0, 1.0])],
-            "/labels": [rr.Points2D([[n + 13.0, 1.0], [n + 13.0, n - 1.0]], radii=[0.0], labels=["0", f"{hi:.3g}"],
-                                    colors=[COLORS["label"]])],
-            # the sheet's zero colour: one zero pixel, stretched over the sheet
-            "/background": [rr.DepthImage(np.zeros((1, 1), np.float32), **shade, draw_order=-30.0),
-                            rr.Transform3D(scale=[n, n, 1.0])],
-        }
-        for k in range(len(meta.scales)):
-            for path, (first, *extra) in parts.items():
-                rec.log(f"/activity/scale{k}/view{path}", first, *extra, static=True)
-        theta = np.linspace(0.0, 2.0 * math.pi, 361)
-        rec.log("/hd_ring/view", rr.Transform3D(scale=FLIP), static=True)
-        rec.log("/hd_ring/view/reference", rr.LineStrips2D([np.column_stack((np.cos(theta), np.sin(theta)))],
-                                                           colors=[COLORS["outline"]], radii=[-1.5],
-                                                           draw_order=40.0), static=True)  # above the curve
-        rec.log("/hd_ring/view/compass", rr.Points2D([[1.7, 0.0], [0.0, 1.7], [-1.7, 0.0], [0.0, -1.7]], radii=[0.0],
-                                                     labels=["E 0°", "N 90°", "W 180°", "S 270°"],
-                                                     colors=[COLORS["label"]]), static=True)
-        rec.log("/hd_ring/view/polar", rr.Points2D.from_fields(colors=[COLORS["estimate"]], radii=[-2.0]),
-                static=True)
-        rec.log("/hd_ring/view/heading", rr.Arrows2D.from_fields(colors=[COLORS["estimate"]], radii=[-1.5]),
-                static=True)
-        rec.log("/activity/ring", rr.DepthImage.from_fields(
-            colormap=_COLORMAP, depth_range=[0.0, float(meta.extra.get("ring_peak") or 1.0) * 1.25], meter=1.0),
-            static=True)
 
     # ----------------------------------------------------------------------------------------
     def _idx(self, steps: np.ndarray) -> list[rr.TimeColumn]:

@@ -18,7 +18,7 @@ __all__ = ["BLOCK_STEPS", "COMPRESSIONS", "FLUSH_SECONDS", "LEVELS", "LIVE_URL",
 LEVELS = ("full", "light", "off")
 COMPRESSIONS = ("zstd", "lz4", "none")
 #: Per-step records reach the files at least every this many steps ...
-BLOCK_STEPS = 512
+BLOCK_STEPS = 2048
 #: ... and at least every this many seconds of wall time.
 FLUSH_SECONDS = 1.0
 #: Where ``logs.live=true`` streams the Rerun recordings by default: the viewer ``rerun`` starts
