@@ -76,3 +76,41 @@ def test_bump_larger_than_window_is_left_to_the_cut_one_by_one() -> None:
     rec = tr.run_recorded(np.full(20, 1.0), np.zeros(20), every=5, window=3)
     assert rec.activity.whole
     assert SnapshotBatch.from_record(rec.activity, rec.result, 0, (0.0, 0.0), 32) is None
+
+
+@pytest.mark.parametrize("window", [None, 3])
+def test_blocks_carry_the_snapshots_the_listeners_get(window: int | None, tmp_path, monkeypatch) -> None:
+    """The packed snapshots of the blocks a sink writes are the snapshots ``on_snapshot`` gets
+    (cut one by one), also when the bumps outgrow the window (``window=3``: every sheet whole)."""
+    import pipeline.logs.driver as driver
+    from mcan.drive import Drive
+    from pipeline.logs import LogSettings, track_with_logs
+
+    if window is not None:
+        monkeypatch.setattr(driver, "window_size", lambda tracker: window)
+    rng = np.random.default_rng(2)
+    n = 400
+    drive = Drive.from_velocities(np.abs(rng.normal(1.5, 0.5, n)), rng.normal(0.0, 0.08, n), dt=0.1, name="d/0")
+    tracker = Tracker(TrackerConfig.multiscale(size=32), x0=drive.x[0], y0=drive.y[0], heading0=drive.heading[0])
+    heard, blocks = [], []
+
+    class Keep:
+        def on_start(self, meta, drive) -> None: ...
+        def on_steps(self, block) -> None:
+            blocks.append(block)
+        def on_snapshot(self, snap, tracker) -> None:
+            heard.append(snap)
+        def on_finish(self, result, error=None) -> None: ...
+
+    track_with_logs(tracker, drive, tmp_path, LogSettings(snapshot_every=5), sinks=[Keep()])
+    written = [s for b in blocks for s in b.snapshots]
+    assert [s.step for s in written] == [s.step for s in heard] == [*range(0, n, 5), n]
+    whole = 0
+    for a, b in zip(written, heard, strict=True):
+        assert (a.est_x, a.est_y, a.est_heading) == (b.est_x, b.est_y, b.est_heading)
+        np.testing.assert_array_equal(a.ring, b.ring)
+        for x, y in zip(a.crops, b.crops, strict=True):
+            assert x[:2] == y[:2]
+            np.testing.assert_array_equal(x[2], y[2])
+            whole += x[2].shape == (32, 32)
+    assert (whole > 0) == (window is not None)
