@@ -14,7 +14,7 @@ estimated path is written at every snapshot step (``logs.snapshot_every``, also 
 topic                   schema                          content, rate
 ======================  ==============================  ================================================
 ``/steps``              protobuf ``mcan.StepBlock``     every per-step record, as arrays, one message
-                                                        per block of <= 512 steps (the full data)
+                                                        per block of <= 2048 steps (the full data)
 ``/tf``                 ``foxglove.FrameTransforms``    ``map -> base_link`` (estimate) and
                                                         ``map -> truth``, every step
 ``/path/truth``         ``foxglove.PosesInFrame``       ground-truth path (every tick), at step 0
