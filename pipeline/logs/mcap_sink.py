@@ -43,6 +43,7 @@ in progress.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import math
@@ -455,9 +456,10 @@ def _stamped_rows(number: int, ns: np.ndarray, build: Any) -> list[bytes]:
     return out
 
 
+@functools.lru_cache(maxsize=32)
 def protobuf_schema(message: type[Message]) -> foxglove.Schema:
     """The MCAP schema of a protobuf message class (its file descriptor set, as Foxglove and
-    ``mcap_protobuf`` read it)."""
+    ``mcap_protobuf`` read it); built once per class."""
     return foxglove.Schema(name=message.DESCRIPTOR.full_name, encoding=SchemaEncoding.Protobuf,
                            data=build_file_descriptor_set(message).SerializeToString())
 
