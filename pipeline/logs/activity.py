@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -102,10 +103,12 @@ class SnapshotBatch:
         nr, nc = box[..., 1], box[..., 3]
         if np.any(dr + nr > win) or np.any(dc + nc > win):
             return None
-        cells = np.arange(win)
-        in_rows = (cells >= dr[..., None]) & (cells < (dr + nr)[..., None])
-        in_cols = (cells >= dc[..., None]) & (cells < (dc + nc)[..., None])
-        data = rec.windows[in_rows[..., :, None] & in_cols[..., None, :]]  # C order: snapshot, sheet, row, column
+        sizes = (nr * nc).ravel()
+        offsets = np.zeros(sizes.size + 1, np.int64)
+        np.cumsum(sizes, out=offsets[1:])
+        data = np.empty(int(offsets[-1]), np.float32)
+        _cut_boxes(rec.windows, dr.astype(np.int64), dc.astype(np.int64), nr.astype(np.int64), nc.astype(np.int64),
+                   offsets, data)
         j = rec.steps - first_step
         ox, oy = origin
         return cls(rec.steps.astype(np.int64), box[..., 0] % size, box[..., 2] % size, nr.astype(np.int64),
@@ -170,6 +173,20 @@ class SnapshotBatch:
         order = np.repeat(starts - (ends - sizes), sizes) + np.arange(int(ends[-1]) if ends.size else 0)
         sheet_starts = np.concatenate(([0], ends.reshape(self.n_sheets, -1)[:, -1]))
         return self.data[order], sheet_starts
+
+
+@numba.njit(cache=True, nogil=True)
+def _cut_boxes(windows: NDArray[np.float32], dr: Ints, dc: Ints, nr: Ints, nc: Ints, offsets: Ints,
+               out: NDArray[np.float32]) -> None:
+    """Copy box ``(dr, dc, nr, nc)[i, k]`` of each window ``windows[i, k]`` (row by row) to
+    ``out[offsets[i * K + k]:]``."""
+    n_snaps, n_sheets = dr.shape
+    for i in range(n_snaps):
+        for k in range(n_sheets):
+            o, r, c, h, w = offsets[i * n_sheets + k], dr[i, k], dc[i, k], nr[i, k], nc[i, k]
+            for a in range(h):
+                for b in range(w):
+                    out[o + a * w + b] = windows[i, k, r + a, c + b]
 
 
 def cells(rows: Ints, cols: Ints) -> tuple[Ints, Ints, Ints]:
