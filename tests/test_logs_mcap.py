@@ -171,7 +171,15 @@ def test_full_run_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, com
     assert fix.latitude == pytest.approx(60.17, abs=0.05) and fix.longitude == pytest.approx(24.94, abs=0.1)
     _, ring = msgs["/hd_ring"][0]
     curve, reference = ring.entities[0].lines
-    assert len(curve.points) == len(reference.points) == 361
+    assert len(reference.points) == 361  # the closed reference circle, one point per neuron
+    r0 = math.hypot(reference.points[0].x, reference.points[0].y)
+    radius = np.array([math.hypot(p.x, p.y) for p in curve.points])
+    angle = np.degrees(np.unwrap([math.atan2(p.y, p.x) for p in curve.points]))
+    assert 3 <= radius.size < 361  # the active run and one neuron either side
+    assert radius[0] == pytest.approx(r0) and radius[-1] == pytest.approx(r0) and np.all(radius[1:-1] > r0)
+    np.testing.assert_allclose(np.diff(angle), 1.0, atol=1e-9)  # neuron by neuron, counter-clockwise
+    peak = math.radians(angle[int(np.argmax(radius))])
+    assert abs(math.remainder(peak - res.heading[0], 2 * math.pi)) < math.radians(3)  # bulge = the heading
     t_ring, ring = msgs["/hd_ring"][1]
     ent = ring.entities[0]
     curve, reference = ent.lines

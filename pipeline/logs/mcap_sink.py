@@ -31,8 +31,8 @@ topic                   schema                          content, rate
 ``/activity/values``    protobuf ``mcan.ActivityBlock``  exact float32 activity (bump windows, ring)
                                                         of every snapshot, one message per block
 ``/hd_ring``            ``foxglove.SceneUpdate``        the ring as a polar line around the estimate
-                                                        (bulge = decoded heading) and its reference
-                                                        circle, at ticks
+                                                        (bulge = decoded heading; where the ring is
+                                                        active) and its reference circle, at ticks
 ======================  ==============================  ================================================
 
 Metadata records: ``run``, ``config``, ``versions`` at the start, ``status`` when finished
@@ -404,7 +404,8 @@ class McapSink:
             self._add("/hd_ring", ns, self._ring_scene(ring, float(t.est_x[i]), float(t.est_y[i]), ns))
 
     def _ring_scene(self, ring: np.ndarray, x: float, y: float, ns: int) -> bytes:
-        """SceneUpdate: the ring's polar curve and its reference circle around the estimate ``(x, y)``."""
+        """SceneUpdate: the ring's polar curve (where it is active, :func:`_drawn`) and its
+        reference circle around the estimate ``(x, y)``."""
         a = ring.astype(np.float64)
         n = a.size
         r0 = self._ring_radius
@@ -416,8 +417,9 @@ class McapSink:
             self._ring_lines[1] += pb.points_blob(_POINTS, ref)  # the same circle every time
         cos, sin = self._ring_trig
         amax = float(a.max()) or 1.0
-        rad = r0 * (1.0 + 0.5 * np.append(a, a[:1]) / amax)
-        curve = pb.points_blob(_POINTS, np.column_stack((rad * cos, rad * sin, np.zeros(n + 1))))
+        at = _drawn(a)
+        rad = r0 * (1.0 + 0.5 * a[at % n] / amax)
+        curve = pb.points_blob(_POINTS, np.column_stack((rad * cos[at], rad * sin[at], np.zeros(at.size))))
         self._ring_entity.timestamp.FromNanoseconds(ns)
         self._ring_pose.position.x, self._ring_pose.position.y = x, y
         pose = pb.field_bytes(_LINE_POSE, self._ring_pose.SerializeToString())
@@ -439,6 +441,18 @@ class McapSink:
         finally:
             w.close()  # the summary: what the file holds
             self._ch.clear()
+
+
+def _drawn(ring: np.ndarray) -> np.ndarray:
+    """Neurons of the ring's polar curve, in order (index ``n`` closes the circle): its active
+    run and one neuron either side (elsewhere the curve is the reference circle), or the whole
+    ring when it is not one run of active neurons."""
+    n = ring.size
+    active = ring > 0
+    starts = np.flatnonzero(active & ~np.roll(active, 1))
+    if starts.size != 1:
+        return np.arange(n + 1)
+    return (starts[0] - 1 + np.arange(int(active.sum()) + 2)) % n
 
 
 def _const(n: int, data: bytes) -> np.ndarray:
