@@ -94,6 +94,10 @@ class TrackerConfig:
     compensate_gain:
         Invert each network's measured motion gain and make up for the sheets' start lag and
         cross-axis drift (see :mod:`mcan.calibration`).
+    compensate_transients:
+        With ``compensate_gain``, also make up for the start lag and the drift (their
+        measurement costs about 0.4 s per new sheet parameter set; the tuner's genomes go
+        without it, the tuned set is tracked with it).
     max_speed:
         Largest speed the tracker accepts (m/step); the sheets' gain is measured up to it
         (with a margin). Faster input is refused (:meth:`Tracker.check_input`), and so is
@@ -114,6 +118,7 @@ class TrackerConfig:
     ring: NetworkParams = field(default_factory=lambda: DEFAULT_RING)
     ring_neurons: int = 360
     compensate_gain: bool = True
+    compensate_transients: bool = True
     max_speed: float = 20.0
     max_turn: float = math.pi
     settle_iterations: int = 2000
@@ -604,7 +609,7 @@ class Tracker(TrackerBase):
         self.sheet_transients = (
             measure_transients(cfg.sheet, size=cfg.size, max_command=3.0 * cfg.max_sheet_shift,
                                fine_to=min(cfg.max_sheet_shift, FINE_SHEET_SHIFT))
-            if cfg.compensate_gain else Transients())
+            if cfg.compensate_gain and cfg.compensate_transients else Transients())
         self.speed_limit, self.turn_limit, self.envelope_note = self._envelope()
         # (displacement, command) tables handed to the compiled step, and the sheets' cross-axis
         # correction (cross, cross_step); size 1 means no compensation

@@ -144,6 +144,9 @@ def test_the_transients_are_measured_on_the_network(shipped: Tracker) -> None:
     plain = Tracker(TrackerConfig.multiscale(sheet=shipped.config.sheet, ring=shipped.config.ring,
                                              compensate_gain=False))
     assert not plain.sheet_transients.valid
+    steady = Tracker(TrackerConfig.multiscale(sheet=shipped.config.sheet, ring=shipped.config.ring,
+                                              compensate_transients=False))  # as the tuner's genomes
+    assert not steady.sheet_transients.valid and steady.sheet_gain.valid
 
 
 def test_a_build_up_too_slow_to_measure_is_not_corrected() -> None:

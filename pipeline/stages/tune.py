@@ -148,7 +148,10 @@ def _fitness_config(cfg: Config, net: Net, sheet: NetworkParams, ring: NetworkPa
     """Tracker of a fitness: the ring with one cheap sheet of fixed parameters, or the sheets' architecture.
 
     Both ask the ring to follow ``model.max_turn``, as the trackers of the track stage do, so a
-    tuned ring is never refused there.
+    tuned ring is never refused there. A sheet genome is tracked with its steady gain
+    compensation only: measuring the start lag and drift of every genome would triple the
+    tuning time for a correction of offsets that do not grow with distance (the tuned set is
+    tracked with it).
     """
     if net == "ring":
         return TrackerConfig(scales=(1.0,), size=cfg.ga.ring_sheet_size, ring_neurons=cfg.model.ring_neurons,
@@ -156,7 +159,7 @@ def _fitness_config(cfg: Config, net: Net, sheet: NetworkParams, ring: NetworkPa
     spec = _architecture(cfg)
     return TrackerConfig(scales=tuple(spec.scales), size=spec.size, ring_neurons=cfg.model.ring_neurons,
                          sheet=sheet, ring=ring, max_speed=max(cfg.ga.sheet_v_range[1], 1e-6),
-                         max_turn=cfg.model.max_turn)
+                         max_turn=cfg.model.max_turn, compensate_transients=False)
 
 
 def _settings_record(cfg: Config) -> dict[str, Any]:
