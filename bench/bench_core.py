@@ -105,8 +105,8 @@ def ga_generation_s(*, numpy_reference: bool, population: int = 24, steps: int =
     for genome in pop:
         params = params_from_genome(dict(zip(names, genome, strict=True)), DEFAULT_SHEET)
         try:
-            tr = Tracker(TrackerConfig.multiscale(sheet=params, ring=DEFAULT_RING))
-            res = run_reference(tr, v, w) if numpy_reference else tr.run(v, w)
+            tr = Tracker(TrackerConfig.multiscale(sheet=params, ring=DEFAULT_RING, compensate_transients=False))
+            res = run_reference(tr, v, w) if numpy_reference else tr.run(v, w)  # as the tuner tracks a genome
             float(np.sum(np.abs(res.x - gx) + np.abs(res.y - gy)))
         except (NetworkCollapseError, ConfigError):  # a collapsing genome scores worst, as in the GA
             pass

@@ -43,6 +43,7 @@ FloatArray = NDArray[np.float64]
 
 __all__ = [
     "COLLAPSED",
+    "GENOME_CONFIG",
     "RING_FITNESS_CONFIG",
     "RING_FITNESS_SHEET",
     "Evaluation",
@@ -59,6 +60,9 @@ COLLAPSED = -math.inf
 #: Parameters of the one small sheet beside the ring in the ring fitness (it never moves there).
 RING_FITNESS_SHEET = DEFAULT_SHEET
 #: Tracker used for the ring fitness: the real 360-neuron ring with one small, cheap sheet.
+#: The paper's architecture as a sheet genome is tracked: steady gain compensation only (the
+#: start lag and drift take 0.4-15 s per parameter set to measure; the tuned set gets them).
+GENOME_CONFIG = TrackerConfig.multiscale(compensate_transients=False)
 RING_FITNESS_CONFIG = TrackerConfig(scales=(1.0,), size=16, sheet=RING_FITNESS_SHEET, ring=DEFAULT_RING)
 
 
@@ -188,8 +192,9 @@ def sheet_fitness(
     v, w:
         Speeds (m/step) and heading changes (rad/step).
     config:
-        Tracker architecture (default :meth:`TrackerConfig.multiscale`); its parameters are
-        replaced by ``sheet_params`` and ``ring_params``.
+        Tracker architecture (default :meth:`TrackerConfig.multiscale` without the start-lag and
+        drift correction, as the tuner tracks a genome); its parameters are replaced by
+        ``sheet_params`` and ``ring_params``.
 
     Returns
     -------
@@ -205,7 +210,7 @@ def _sheet(sheet_params: NetworkParams, ring_params: NetworkParams, v: ArrayLike
     va = np.asarray(v, dtype=np.float64)
     wa = np.asarray(w, dtype=np.float64)
     try:
-        cfg = (config or TrackerConfig.multiscale()).with_params(sheet=sheet_params, ring=ring_params)
+        cfg = (config or GENOME_CONFIG).with_params(sheet=sheet_params, ring=ring_params)
         res = Tracker(cfg).run(va, wa)
     except (NetworkCollapseError, ConfigError, InputRangeError) as exc:
         return Evaluation(COLLAPSED, str(exc))
