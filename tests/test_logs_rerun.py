@@ -429,8 +429,12 @@ def test_torus_pieces_lie_inside_the_sheet() -> None:
     n = 10
     for r0, c0, h, w in ((0, 0, 3, 4), (8, 2, 4, 3), (3, 9, 2, 5), (7, 8, 5, 6), (0, 5, 10, 5), (9, 9, 10, 10)):
         a = rng.random((h, w)).astype(np.float32) + 0.1
-        pieces = torus_pieces((r0, c0, a), n)
-        assert len(pieces) == PIECES
+        one = [np.array([x]) for x in (r0, c0, h, w)]
+        cut = torus_pieces(*one, a.ravel(), n)
+        assert len(cut) == PIECES
+        pieces = [(int(q.row[0]), int(q.col[0]), q.values.reshape(int(q.height[0]), int(q.width[0])))
+                  if q.here[0] else None for q in cut]
+        assert all(q.values.size == 0 for q in cut if not q.here[0])
         sheet = np.zeros((n, n), np.float32)
         for piece in pieces:
             if piece is None:

@@ -44,6 +44,8 @@ def block_limit(remaining: int) -> int:
     tracked, and little is left to write once tracking ends (the last block, under
     :data:`TAIL_STEPS` poses)."""
     return min(BLOCK_STEPS, max(TAIL_STEPS, remaining // 2))
+
+
 MCAP_NAME = "run.mcap"
 RRD_NAME = "run.rrd"
 

@@ -89,10 +89,8 @@ def strings(values: Sequence[str]) -> pa.Array:
 def blobs(arrays: Sequence[np.ndarray], dtype: Any) -> pa.Array:
     """Each array's bytes as ``dtype`` (an image buffer per element)."""
     flat = [np.ascontiguousarray(a, dtype=dtype).reshape(-1) for a in arrays]
-    offsets = np.zeros(len(flat) + 1, np.int32)
-    np.cumsum([a.nbytes for a in flat], out=offsets[1:])
-    data = np.concatenate(flat).view(np.uint8) if flat else np.zeros(0, np.uint8)
-    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(data), type=_BLOB)
+    values = np.concatenate(flat) if flat else np.zeros(0, dtype)
+    return packed_blobs(values, np.array([a.size for a in flat], np.int64))
 
 
 def packed_blobs(values: np.ndarray, sizes: np.ndarray) -> pa.Array:

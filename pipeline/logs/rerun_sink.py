@@ -65,7 +65,7 @@ import math
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import rerun as rr
@@ -79,8 +79,8 @@ from pipeline.logs import rerun_live
 from pipeline.logs.activity import SnapshotBatch, cells
 from pipeline.logs.records import RunMeta, StepBlock, error_status, heading_deg, lonlat_transformer
 
-__all__ = ["COLORS", "FLIP", "PLOTS", "RERUN_VERSION", "SERIES", "THEME_BACKGROUNDS", "RerunSink", "blueprint",
-           "check_rerun_version", "contrast_ratio", "grid", "map_zoom", "run_document", "torus_pieces"]
+__all__ = ["COLORS", "FLIP", "PLOTS", "RERUN_VERSION", "SERIES", "THEME_BACKGROUNDS", "Piece", "RerunSink",
+           "blueprint", "check_rerun_version", "contrast_ratio", "grid", "map_zoom", "run_document", "torus_pieces"]
 
 #: The rerun-sdk version the recordings are written with (pinned in pyproject.toml).
 RERUN_VERSION = "0.41.0"
@@ -184,24 +184,36 @@ _D = {"positions": rr.Points2D.descriptor_positions(), "scalars": rr.Scalars.des
       "geo_strips": rr.GeoLineStrings.descriptor_line_strings()}
 
 
-def torus_pieces(crop: tuple[int, int, np.ndarray], size: int) -> list[tuple[int, int, np.ndarray] | None]:
-    """A bump's window ``(row0, col0, values)`` on the ``size x size`` torus (see
-    :class:`~pipeline.logs.records.Snapshot`) cut into the pieces that lie inside the sheet:
-    ``[p0, p1, p2, p3]``, piece ``2 * wr + wc`` holding the rows that wrapped (``wr = 1``: past
-    the bottom edge, placed from row 0) or not, and the columns likewise; ``None`` where there
-    is no such piece. Each piece is ``(row, col, values)`` with ``row + height <= size`` and
-    ``col + width <= size``."""
-    r0, c0, a = crop
-    h, w = a.shape
-    if r0 + h <= size and c0 + w <= size:  # the usual case: inside the sheet as it is
-        return [crop if a.size else None, None, None, None]
-    rows = [(r0, slice(0, min(h, size - r0))), (0, slice(size - r0, h))]
-    cols = [(c0, slice(0, min(w, size - c0))), (0, slice(size - c0, w))]
-    out: list[tuple[int, int, np.ndarray] | None] = []
-    for r, rs in rows:
-        for c, cs in cols:
-            piece = a[rs, cs]
-            out.append((r, c, piece) if piece.size else None)
+class Piece(NamedTuple):
+    """One of the four pieces of a sheet's windows over ``S`` snapshots (:func:`torus_pieces`)."""
+
+    here: np.ndarray  # (S,) bool: the snapshot's window has this piece
+    row: np.ndarray  # (S,) its top-left cell on the sheet
+    col: np.ndarray
+    height: np.ndarray  # (S,) its size (0 where it is not here)
+    width: np.ndarray
+    values: np.ndarray  # the values of the pieces that are here, snapshot by snapshot, row by row
+
+
+def torus_pieces(row0: np.ndarray, col0: np.ndarray, rows: np.ndarray, cols: np.ndarray, values: np.ndarray,
+                 size: int) -> list[Piece]:
+    """Windows ``(row0, col0, values)`` of one sheet (see :class:`~pipeline.logs.records.Snapshot`;
+    ``(S,)`` arrays, ``values`` the windows one after the other, row by row) on the ``size x size``
+    torus, cut into the pieces that lie inside the sheet: piece ``2 * wr + wc`` holds the rows
+    that ran past the last row (``wr = 1``: placed from row 0) or not, and the columns likewise
+    (``wc``); each lies inside the sheet."""
+    heights = (np.minimum(rows, size - row0), np.maximum(0, row0 + rows - size))  # wr = 0, 1
+    widths = (np.minimum(cols, size - col0), np.maximum(0, col0 + cols - size))
+    label = None  # every value in piece 0: no window runs across an edge
+    if heights[1].any() or widths[1].any():
+        window, a, b = cells(rows, cols)
+        label = 2 * ((row0[window] + a) >= size) + ((col0[window] + b) >= size)
+    out = []
+    for p in range(PIECES):
+        wr, wc = divmod(p, 2)
+        h, w = heights[wr], widths[wc]
+        out.append(Piece((h > 0) & (w > 0), np.zeros_like(row0) if wr else row0, np.zeros_like(col0) if wc else col0,
+                         h, w, (values if p == 0 else values[:0]) if label is None else values[label == p]))
     return out
 
 
@@ -554,35 +566,23 @@ class RerunSink:
         torus, :func:`torus_pieces`), the ring's activity, its polar curve and the heading arrow."""
         steps = t.steps
         idx = self._idx(steps)
-        n, m = t.size, t.n_sheets
-        r0, c0, nr, nc = t.row0, t.col0, t.rows, t.cols
         data, starts = t.by_sheet()
         data = data.astype(self.dtype, copy=False)
-        heights = (np.minimum(nr, n - r0), np.maximum(0, r0 + nr - n))  # of the pieces (wr = 0, 1)
-        widths = (np.minimum(nc, n - c0), np.maximum(0, c0 + nc - n))
-        for k in range(m):
+        for k in range(t.n_sheets):
             values = data[starts[k] : starts[k + 1]]  # sheet k's windows, snapshot by snapshot
-            if heights[1][:, k].any() or widths[1][:, k].any():  # a window runs across an edge: cut it
-                window, a, b = cells(nr[:, k], nc[:, k])
-                piece = 2 * ((r0[window, k] + a) >= n) + ((c0[window, k] + b) >= n)
-            else:
-                piece = None
-            for p in range(PIECES):
-                wr, wc = divmod(p, 2)
-                h, w = heights[wr][:, k], widths[wc][:, k]
-                here = (h > 0) & (w > 0)
+            pieces = torus_pieces(t.row0[:, k], t.col0[:, k], t.rows[:, k], t.cols[:, k], values, t.size)
+            for p, piece in enumerate(pieces):
+                here = piece.here
                 # a row where the piece is, and where it was at the snapshot before (an empty row: cleared)
                 rows = here | np.concatenate(([self._pieces_shown.get((k, p), False)], here[:-1]))
                 self._pieces_shown[(k, p)] = bool(here[-1])
                 if not rows.any():
                     continue
                 lengths = here[rows].astype(np.int64)  # 0: no piece here (cleared)
-                hw = np.column_stack((h[here], w[here]))
-                corners = np.column_stack((np.zeros(len(hw)) if wc else c0[here, k], np.zeros(len(hw)) if wr
-                                           else r0[here, k], np.zeros(len(hw))))
+                hw = np.column_stack((piece.height[here], piece.width[here]))
+                corners = np.column_stack((piece.col[here], piece.row[here], np.zeros(len(hw))))
                 self._put(f"/activity/scale{k}/view/bump/{p}", idx if rows.all() else self._idx(steps[rows]),
-                          rc.column(_D["buffer"], rc.packed_blobs(values if piece is None else values[piece == p],
-                                                                  hw[:, 0] * hw[:, 1]), lengths),
+                          rc.column(_D["buffer"], rc.packed_blobs(piece.values, hw[:, 0] * hw[:, 1]), lengths),
                           rc.column(_D["format"], rc.image_formats(hw, self.dtype), lengths),
                           rc.column(_D["translation"], rc.vectors(corners), lengths))
         rings = t.ring
