@@ -159,6 +159,17 @@ class SnapshotBatch:
             out[full] = np.maximum.reduceat(self.data, self.offsets[:-1][full])
         return out.reshape(self.rows.shape)
 
+    def images(self, peaks: NDArray[np.float32]) -> NDArray[np.uint8]:
+        """Every window placed on its sheet as a mono8 image, ``round(255 * a / peak)`` with
+        ``peaks`` = :meth:`peaks` (0 where a sheet is silent), north up: image row ``size - 1 - r``
+        shows sheet row ``r``. ``(S * K, size, size)``, snapshot by snapshot, sheet by sheet."""
+        n = self.size
+        scale = (255.0 / np.where(peaks > 0, peaks, 1.0).astype(np.float64)).astype(np.float32).ravel()
+        out = np.zeros((self.rows.size, n, n), np.uint8)
+        _paint(self.data, self.row0.ravel(), self.col0.ravel(), self.rows.ravel(), self.cols.ravel(), self.offsets,
+               scale, out)
+        return out
+
     def cells(self) -> tuple[Ints, Ints, Ints]:
         """Per value of :attr:`data`: its window (``snapshot * K + sheet``) and its row and column
         within the window."""
@@ -187,6 +198,20 @@ def _cut_boxes(windows: NDArray[np.float32], dr: Ints, dc: Ints, nr: Ints, nc: I
             for a in range(h):
                 for b in range(w):
                     out[o + a * w + b] = windows[i, k, r + a, c + b]
+
+
+@numba.njit(cache=True, nogil=True)
+def _paint(data: NDArray[np.float32], row0: Ints, col0: Ints, rows: Ints, cols: Ints, offsets: Ints,
+           scale: NDArray[np.float32], out: NDArray[np.uint8]) -> None:
+    """Window ``w`` (``data[offsets[w]:]``, ``rows[w] x cols[w]`` at ``(row0[w], col0[w])`` on the
+    torus) times ``scale[w]``, rounded, into image ``out[w]`` (image row ``n - 1 - r`` = sheet row ``r``)."""
+    n = out.shape[1]
+    for w in range(rows.size):
+        o, h, wd, s = offsets[w], rows[w], cols[w], scale[w]
+        for a in range(h):
+            r = n - 1 - (row0[w] + a) % n
+            for b in range(wd):
+                out[w, r, (col0[w] + b) % n] = np.uint8(np.rint(data[o + a * wd + b] * s))
 
 
 def cells(rows: Ints, cols: Ints) -> tuple[Ints, Ints, Ints]:

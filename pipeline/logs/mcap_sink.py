@@ -129,6 +129,8 @@ _FRAME_ID = pb.field_number(RawImage, "frame_id")
 _DATA = pb.field_number(RawImage, "data")
 _ACT = {f.name: f.number for f in pb.ActivityBlock.DESCRIPTOR.fields}
 _LINE_POSE = pb.field_number(LinePrimitive, "pose")
+_POSITION, _ORIENTATION = pb.field_number(Pose, "position"), pb.field_number(Pose, "orientation")
+_ENTITY_STAMP, _IMAGE_STAMP = pb.field_number(SceneEntity, "timestamp"), pb.field_number(RawImage, "timestamp")
 _TRANSFORMS = pb.field_number(FrameTransforms, "transforms")
 _TF_STAMP, _TF_TRANSLATION, _TF_ROTATION = (pb.field_number(FrameTransform, f)
                                             for f in ("timestamp", "translation", "rotation"))
@@ -190,9 +192,6 @@ class McapSink:
         self._ring_radius = 1.0
         self._ring_trig: tuple[np.ndarray, np.ndarray] | None = None
         self._ring_lines: list[bytes] = []
-        self._ring_entity = SceneEntity(frame_id="map", id="hd_ring", frame_locked=False)
-        self._ring_pose = Pose()
-        self._ring_pose.orientation.w = 1.0
         self._canvas_size = 0
         self._image_fields: list[bytes] = []
         self._steps_written = 0
@@ -205,7 +204,8 @@ class McapSink:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._context = foxglove.Context()  # this file's own channels
         w = foxglove.open_mcap(self.path, allow_overwrite=True, context=self._context,
-                               writer_options=MCAPWriteOptions(compression=_COMPRESSION[self.compression], profile=""))
+                               writer_options=MCAPWriteOptions(compression=_COMPRESSION[self.compression], profile="",
+                                                              chunk_size=None))  # a block = a chunk
         self._writer = w
         pb_sid = {m: protobuf_schema(m) for m in (
             pb.StepBlockMsg, FrameTransforms, PosesInFrame, LocationFix, RawImage, pb.ActivityBlock, SceneUpdate)}
@@ -386,28 +386,25 @@ class McapSink:
             data_key = pb.varint(_DATA << 3 | 2) + pb.varint(n * n)  # the pixels follow
             self._image_fields = [pb.field_bytes(_FRAME_ID, f"sheet{k}".encode()) + data_key for k in range(m)]
             self._canvas_size = n
-        canvas = np.zeros((len(t) * m, n, n), np.uint8)  # image row n - 1 - r shows sheet row r (north up)
-        window, a, b = t.cells()
-        scale = (255.0 / np.where(peaks > 0, peaks, 1.0).astype(np.float64)).astype(np.float32).ravel()
-        rows, cols = (t.row0.ravel()[window] + a) % n, (t.col0.ravel()[window] + b) % n
-        canvas[window, n - 1 - rows, cols] = np.rint(t.data * scale[window])
-        img = RawImage(width=n, height=n, encoding="mono8", step=n)
-        for i, (step, ns) in enumerate(zip(t.steps.tolist(), meta.step_ns(t.steps).tolist(), strict=True)):
-            img.timestamp.FromNanoseconds(ns)
-            head = img.SerializeToString()  # + frame_id and data, encoded directly (one copy of the pixels less)
+        canvas = t.images(peaks)
+        head = RawImage(width=n, height=n, encoding="mono8", step=n).SerializeToString()  # after the timestamp
+        times = meta.step_ns(t.steps).tolist()
+        ring_peaks = t.ring.max(axis=1).tolist() if t.ring.shape[1] else [0.0] * len(t)
+        scenes = self._ring_scenes(t.ring, t.est_x, t.est_y, times)
+        for i, (step, ns) in enumerate(zip(t.steps.tolist(), times, strict=True)):
+            stamp = pb.timestamp(_IMAGE_STAMP, ns) + head  # + frame_id and data, encoded directly
             for k in range(m):
-                self._add(f"/activity/scale{k}", ns, b"".join((head, self._image_fields[k], canvas[i * m + k].data)))
-            ring = t.ring[i]
-            ring_peak = float(ring.max()) if ring.size else 0.0
+                self._add(f"/activity/scale{k}", ns, b"".join((stamp, self._image_fields[k], canvas[i * m + k].data)))
             self._add("/activity/peak", ns, json.dumps(
-                {"step": step, "peak": peaks[i].tolist(), "ring_peak": ring_peak}).encode())
-            self._add("/hd_ring", ns, self._ring_scene(ring, float(t.est_x[i]), float(t.est_y[i]), ns))
+                {"step": step, "peak": peaks[i].tolist(), "ring_peak": float(ring_peaks[i])}).encode())
+            self._add("/hd_ring", ns, scenes[i])
 
-    def _ring_scene(self, ring: np.ndarray, x: float, y: float, ns: int) -> bytes:
-        """SceneUpdate: the ring's polar curve (where it is active, :func:`_drawn`) and its
-        reference circle around the estimate ``(x, y)``."""
-        a = ring.astype(np.float64)
-        n = a.size
+    def _ring_scenes(self, rings: np.ndarray, x: np.ndarray, y: np.ndarray, times: list[int]) -> list[bytes]:
+        """SceneUpdate per snapshot (row of ``rings``, estimate ``(x, y)``, log time ``times``):
+        the ring's polar curve (where it is active, :func:`_drawn`) and its reference circle
+        around the estimate."""
+        a = rings.astype(np.float64)
+        s, n = a.shape
         r0 = self._ring_radius
         if self._ring_trig is None or self._ring_trig[0].size != n + 1:
             theta = np.arange(n + 1) * (2.0 * math.pi / n)
@@ -416,17 +413,23 @@ class McapSink:
             self._ring_lines = [_line(color, width) for color, width in _RING_STYLE]
             self._ring_lines[1] += pb.points_blob(_POINTS, ref)  # the same circle every time
         cos, sin = self._ring_trig
-        amax = float(a.max()) or 1.0
-        at = _drawn(a)
-        rad = r0 * (1.0 + 0.5 * a[at % n] / amax)
-        curve = pb.points_blob(_POINTS, np.column_stack((rad * cos[at], rad * sin[at], np.zeros(at.size))))
-        self._ring_entity.timestamp.FromNanoseconds(ns)
-        self._ring_pose.position.x, self._ring_pose.position.y = x, y
-        pose = pb.field_bytes(_LINE_POSE, self._ring_pose.SerializeToString())
-        body = self._ring_entity.SerializeToString()
-        body += pb.field_bytes(_LINES, self._ring_lines[0] + pose + curve)
-        body += pb.field_bytes(_LINES, self._ring_lines[1] + pose)
-        return pb.field_bytes(_ENTITIES, body)
+        at, counts = _drawn(a)
+        row = np.repeat(np.arange(s), counts)
+        amax = a.max(axis=1) if n else np.zeros(s)
+        rad = r0 * (1.0 + 0.5 * a[row, at % n] / np.where(amax > 0, amax, 1.0)[row])
+        curves = pb.points_blob(_POINTS, np.column_stack((rad * cos[at], rad * sin[at], np.zeros(at.size))))
+        size = len(curves) // max(1, at.size)  # every point record has the same length
+        ends = (np.cumsum(counts) * size).tolist()
+        entity = SceneEntity(frame_id="map", id="hd_ring", frame_locked=False).SerializeToString()
+        out = []
+        for i, (ns, px, py) in enumerate(zip(times, x.tolist(), y.tolist(), strict=True)):
+            pose = pb.field_bytes(_LINE_POSE, pb.planar_pose(_POSITION, _ORIENTATION, px, py, 0.0))
+            body = b"".join((pb.timestamp(_ENTITY_STAMP, ns), entity,
+                             pb.field_bytes(_LINES, b"".join((self._ring_lines[0], pose,
+                                                              curves[(ends[i - 1] if i else 0) : ends[i]]))),
+                             pb.field_bytes(_LINES, self._ring_lines[1] + pose)))
+            out.append(pb.field_bytes(_ENTITIES, body))
+        return out
 
     # ----------------------------------------------------------------------------------------
     def on_finish(self, result: TrackResult | None, error: BaseException | None = None) -> None:
@@ -443,16 +446,20 @@ class McapSink:
             self._ch.clear()
 
 
-def _drawn(ring: np.ndarray) -> np.ndarray:
-    """Neurons of the ring's polar curve, in order (index ``n`` closes the circle): its active
-    run and one neuron either side (elsewhere the curve is the reference circle), or the whole
-    ring when it is not one run of active neurons."""
-    n = ring.size
-    active = ring > 0
-    starts = np.flatnonzero(active & ~np.roll(active, 1))
-    if starts.size != 1:
-        return np.arange(n + 1)
-    return (starts[0] - 1 + np.arange(int(active.sum()) + 2)) % n
+def _drawn(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Neurons of each ring's polar curve (rows of ``rings``), in order, one ring after the other,
+    and their number per ring: the ring's active run and one neuron either side (elsewhere the
+    curve is the reference circle), or the whole ring (index ``n`` closes the circle) when it is
+    not one run of active neurons."""
+    n = rings.shape[1]
+    active = rings > 0
+    starts = active & ~np.roll(active, 1, axis=1)
+    one_run = starts.sum(axis=1) == 1
+    counts = np.where(one_run, active.sum(axis=1) + 2, n + 1)
+    first = np.where(one_run, np.argmax(starts, axis=1) - 1, 0)
+    offsets = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+    at = np.repeat(first, counts) + offsets
+    return np.where(np.repeat(one_run, counts), at % n, at), counts
 
 
 def _const(n: int, data: bytes) -> np.ndarray:
