@@ -4,8 +4,8 @@ Logging lives at the edge of the project: :mod:`mcan` knows nothing about MCAP o
 tracker is driven in blocks (:func:`track_with_logs`); the sinks receive the per-step
 records as they go, in blocks of at most :data:`BLOCK_STEPS` steps or :data:`FLUSH_SECONDS`
 of wall time (:class:`StepBlock`, with the activity :class:`Snapshot` s of the ``full``
-level), and write them at once in a thread of their own while the tracker (which releases
-the GIL in its compiled loop) tracks the next block, so a killed run leaves files that hold every step up to
+level), and write them at once in a process of their own (:mod:`pipeline.logs.writer_process`)
+while the tracker tracks the next block, so a killed run leaves files that hold every step up to
 shortly before the kill (``python -m pipeline.logs repair <run folder>`` completes them). On
 any exception, Ctrl-C or SIGTERM (as ``KeyboardInterrupt``) the files are finished with what
 was tracked and the exception propagates.

@@ -1,9 +1,13 @@
 """The driver: runs the tracker in blocks and streams the records to the sinks as it goes.
 
 A :class:`~mcan.tracker.Tracker` records the ``full`` level's snapshots inside its compiled
-loop (:meth:`~mcan.tracker.Tracker.run_recorded`), so the blocks are as long as the flush
-rules allow (:data:`BLOCK_STEPS` steps, half of :data:`FLUSH_SECONDS` of tracking); any other
-tracker is run one snapshot interval at a time and its snapshots cut from its state.
+loop (:meth:`~mcan.tracker.Tracker.run_recorded`) and is called :data:`HANDOVER_STEPS` steps
+at a time; any other tracker is run one snapshot interval at a time and its snapshots cut from
+its state. The blocks fit the writer: the poses tracked so far are handed over as soon as the
+writer is idle (at least :data:`HANDOVER_STEPS` of them), and at the latest when
+:data:`BLOCK_STEPS` poses or :data:`FLUSH_SECONDS` of wall time wait. A writer that keeps up
+gets short blocks (little is left to write when tracking ends); a slower one gets longer
+blocks, each written while the next is tracked, so that its cost per block is paid less often.
 """
 
 from __future__ import annotations
@@ -33,17 +37,9 @@ from pipeline.logs.writer import SinkThread, switch_interval
 
 __all__ = ["MCAP_NAME", "RRD_NAME", "signals_deferred", "take_snapshot", "track_with_logs", "window_size"]
 
-#: Fewest poses of a block before the run's last one (see :func:`block_limit`).
-TAIL_STEPS = 128
-
-
-def block_limit(remaining: int) -> int:
-    """Most poses of the next block when ``remaining`` poses are left to hand over:
-    :data:`BLOCK_STEPS`, but at most half of what is left (at least :data:`TAIL_STEPS`). The
-    blocks shrink towards the end of a run, so each is written while the next, half as long, is
-    tracked, and little is left to write once tracking ends (the last block, under
-    :data:`TAIL_STEPS` poses)."""
-    return min(BLOCK_STEPS, max(TAIL_STEPS, remaining // 2))
+#: Most steps per tracker call while a run is logged: after each call a block is handed over if
+#: the writer is idle (see :meth:`_LoggedRun.track`), so the writer waits at most this long.
+HANDOVER_STEPS = 256
 
 
 MCAP_NAME = "run.mcap"
@@ -303,26 +299,27 @@ class _Stream:
 
 
 def _make_sinks(out_dir: Path, settings: LogSettings) -> list[Sink]:
-    sinks: list[Sink] = []
+    """The file sinks ``settings`` asks for, in a writer process of their own
+    (:class:`~pipeline.logs.writer_process.ProcessSinks`)."""
+    from pipeline.logs.writer_process import ProcessSinks, SinkSpec
+
+    specs: list[SinkSpec] = []
     if settings.mcap:
-        from pipeline.logs.mcap_sink import McapSink
-
-        sinks.append(McapSink(out_dir / MCAP_NAME, compression=settings.compression))
+        specs.append(("mcap", str(out_dir / MCAP_NAME), {"compression": settings.compression}))
     if settings.rerun:
-        from pipeline.logs.rerun_sink import RerunSink
-
-        sinks.append(RerunSink(out_dir / RRD_NAME, float16=settings.rrd_float16))
-    return sinks
+        specs.append(("rrd", str(out_dir / RRD_NAME), {"float16": settings.rrd_float16}))
+    return [ProcessSinks(specs)] if specs else []
 
 
 def _segment_length(settings: LogSettings, rate: float, recorded: bool) -> int:
-    """Steps per tracker call: as many as fit in a block and in half of :data:`FLUSH_SECONDS`
-    at the measured rate (steps/s; one snapshot interval before it is known); one snapshot
-    interval when the snapshots are cut from the tracker's state (``recorded`` false)."""
+    """Steps per tracker call: :data:`HANDOVER_STEPS`, fewer when that is more than half of
+    :data:`FLUSH_SECONDS` of tracking at the measured rate (steps/s; one snapshot interval
+    before it is known); one snapshot interval when the snapshots are cut from the tracker's
+    state (``recorded`` false)."""
     k = settings.snapshot_every
     if settings.snapshots and not recorded:
         return k
-    return max(1, min(BLOCK_STEPS, int(rate * 0.5 * FLUSH_SECONDS))) if rate > 0 else min(k, BLOCK_STEPS)
+    return max(1, min(HANDOVER_STEPS, int(rate * 0.5 * FLUSH_SECONDS))) if rate > 0 else min(k, HANDOVER_STEPS)
 
 
 def track_with_logs(
@@ -336,9 +333,11 @@ def track_with_logs(
 ) -> TrackResult:
     """Track ``drive`` from the tracker's current state and log the run as it goes.
 
-    The sinks write in a thread of their own (:class:`~pipeline.logs.writer.SinkThread`)
-    while the tracker tracks the next block; ``on_snapshot`` is called in the caller's
-    thread, at the latest before the block that holds the snapshot is handed over.
+    The sinks are called in a thread of their own (:class:`~pipeline.logs.writer.SinkThread`)
+    while the tracker tracks the next block; the file sinks ``settings`` selects write in a
+    process of their own (:class:`~pipeline.logs.writer_process.ProcessSinks`). ``on_snapshot``
+    is called in the caller's thread, at the latest before the block that holds the snapshot
+    is handed over.
 
     Parameters
     ----------
@@ -410,19 +409,17 @@ class _LoggedRun:
             if settings.snapshots:
                 self.pending.append(self._now(0))
             lo, total, rate = 0, drive.n_steps, 0.0
-            by_rate = self.recorded or not settings.snapshots  # else one snapshot interval per call
             while lo < total:
                 size = _segment_length(settings, rate, self.recorded)
-                limit = block_limit(total - stream.sent_poses) if by_rate else BLOCK_STEPS
-                if by_rate:  # fill the block up to its limit of poses not yet handed over
-                    size = max(1, min(size, limit - (stream.n_poses - stream.sent_poses)))
+                size = max(1, min(size, BLOCK_STEPS - (stream.n_poses - stream.sent_poses)))
                 hi = min(lo + size, total)
                 t0 = time.perf_counter()
                 self._block(lo, hi)
                 rate = (hi - lo) / max(time.perf_counter() - t0, 1e-9)
                 lo = hi
                 writer.check()
-                if stream.due(FLUSH_SECONDS / 2 if by_rate else FLUSH_SECONDS, limit):
+                waiting = stream.n_poses - stream.sent_poses
+                if (writer.idle and waiting >= HANDOVER_STEPS) or stream.due(FLUSH_SECONDS, BLOCK_STEPS):
                     self.deliver()
                 elif writer.is_started:
                     self.show()

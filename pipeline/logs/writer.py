@@ -1,11 +1,13 @@
 """The sinks' own thread: the tracker tracks the next block while the last one is written.
 
-The tracker's compiled loop releases the GIL (``nogil``), so on a machine with a core to
-spare the writing costs little wall time. At most one block is in flight: :meth:`SinkThread.submit`
-waits until the previous block is written, so the files are never more than the block being
-written and the block being tracked behind. A sink's error stops the writing (later jobs are
-skipped) and is raised in the caller's thread by the next :meth:`~SinkThread.submit` or
-:meth:`~SinkThread.check`. Signals are only ever handled in the main thread, so a Ctrl-C
+The tracker's compiled loop releases the GIL (``nogil``), so the tracker tracks while this
+thread waits for the sinks; the file sinks themselves write in a process of their own
+(:mod:`pipeline.logs.writer_process`), this thread only hands them the blocks. At most one
+block is in flight: :meth:`SinkThread.submit` waits until the previous block is written, so
+the files are never more than the block being written and the block being tracked behind. A
+sink's error stops the writing (later jobs are skipped) and is raised in the caller's thread by
+the next :meth:`~SinkThread.submit` or :meth:`~SinkThread.check`. Signals are only ever handled
+in the main thread, so a Ctrl-C
 cannot land inside a record.
 """
 

@@ -1,0 +1,275 @@
+"""The file sinks of a run in a process of their own.
+
+The tracker's compiled loop releases the GIL, so a writer *thread* could write one block while
+the next is tracked; but on a machine whose two cores are not two whole cores, a thread of the
+tracker's own process doing the writing slows the tracker down by 1.3 to 1.8 times, while the
+same writing in another process leaves it at full speed (``bench/bench_logging.py`` measures
+both sides; ``docs/performance.md``). So the MCAP and Rerun sinks of a run live in a writer
+process: :class:`ProcessSinks` is the one sink the driver sees, and hands each call
+(``on_start``, ``on_steps``, ``on_finish``) to that process and waits for its answer there, in
+the driver's writer thread, which waits without holding the GIL.
+
+A writer process (``python -m pipeline.logs.writer_process``) serves one run at a time and is
+kept for the next run of the same process (starting one costs its imports, about a second), so
+a worker that tracks many drives starts one. It ends when its parent does: it exits at the end
+of its pipe. It ignores SIGINT and SIGTERM (Ctrl-C in a terminal reaches the whole process
+group): the run's own process decides, and finishes the files through it (status
+``interrupted``). When the run's process dies without a word (``kill -9``), the writer sees the
+end of its pipe and exits without finishing the files, which then hold every block written
+before, as a killed run leaves them (``python -m pipeline.logs repair`` completes them).
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import pickle
+import signal
+import socket
+import subprocess
+import sys
+import threading
+from collections.abc import Sequence
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from mcan.drive import Drive
+from mcan.tracker import TrackResult
+from pipeline.logs.records import RunMeta, Sink, StepBlock
+
+__all__ = ["ProcessSinks", "SinkSpec", "serve"]
+
+#: One sink of the writer process: its kind (``"mcap"`` or ``"rrd"``), its file and its options
+#: (``McapSink(path, **options)``, ``RerunSink(path, **options)``).
+SinkSpec = tuple[str, str, dict[str, Any]]
+#: How long a writer process that is let go may take to exit before it is killed (s).
+EXIT_TIMEOUT_S = 10.0
+
+
+class _Writer:
+    """A writer process and the parent's end of its pipe."""
+
+    def __init__(self) -> None:
+        ours, theirs = socket.socketpair()
+        try:
+            self.proc = subprocess.Popen([sys.executable, "-m", "pipeline.logs.writer_process", str(theirs.fileno())],
+                                         pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+        finally:
+            theirs.close()
+        self.conn = Connection(ours.detach())
+
+    def call(self, op: str, arg: Any) -> Any:
+        """Send ``(op, arg)`` and return the answer; the process's error is raised here."""
+        try:
+            self.conn.send((op, arg))
+            status, value = self.conn.recv()
+        except (EOFError, OSError) as exc:
+            raise self._ended(op, exc) from exc
+        if status == "error":
+            raise value
+        return value
+
+    def _ended(self, op: str, exc: BaseException) -> RuntimeError:
+        code = self.proc.poll()
+        return RuntimeError(f"logs: the writer process (pid {self.proc.pid}) ended"
+                            f"{'' if code is None else f' with exit code {code}'} during {op}: {exc!r}")
+
+    def close(self) -> None:
+        """Let the process go: it exits at the end of its pipe (killed by its PID if it does not)."""
+        self.conn.close()
+        try:
+            self.proc.wait(timeout=EXIT_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+_IDLE: list[_Writer] = []
+_LOCK = threading.Lock()
+
+
+def _acquire() -> _Writer:
+    """An idle writer process that is still alive, or a new one."""
+    with _LOCK:
+        while _IDLE:
+            w = _IDLE.pop()
+            if w.proc.poll() is None:
+                return w
+            w.close()
+    return _Writer()
+
+
+def _release(w: _Writer) -> None:
+    with _LOCK:
+        _IDLE.append(w)
+
+
+@atexit.register
+def _close_idle() -> None:
+    with _LOCK:
+        idle = list(_IDLE)
+        _IDLE.clear()
+    for w in idle:
+        w.close()
+
+
+def _portable(error: BaseException | None) -> tuple[bool, str, str, int | None] | None:
+    """What the sinks record of ``error`` (:func:`pipeline.logs.records.error_status`): whether it
+    is an interruption, its type's name, its message and its step; sent instead of the exception,
+    which need not pickle."""
+    if error is None:
+        return None
+    step = getattr(error, "step", None)
+    step = step if isinstance(step, int) and not isinstance(step, bool) else None
+    return isinstance(error, KeyboardInterrupt | SystemExit), type(error).__name__, str(error), step
+
+
+def _rebuilt(error: tuple[bool, str, str, int | None] | None) -> BaseException | None:
+    """An exception that :func:`~pipeline.logs.records.error_status` records as it recorded the
+    one :func:`_portable` describes (same kind, type name, message and step)."""
+    if error is None:
+        return None
+    interrupt, name, message, step = error
+    kind: type[BaseException] = type(name, (KeyboardInterrupt if interrupt else Exception,), {"step": step})
+    return kind(message)
+
+
+class ProcessSinks:
+    """The sinks ``specs`` of one run, in a writer process (see the module's doc): one sink
+    standing for all of them. Each call waits for the process's answer and raises its error."""
+
+    def __init__(self, specs: Sequence[SinkSpec]) -> None:
+        self.specs = list(specs)
+        self._writer: _Writer | None = None
+
+    def on_start(self, meta: RunMeta, drive: Drive) -> None:
+        w = _acquire()
+        try:
+            w.call("start", (self.specs, meta, drive))
+        except BaseException:
+            w.close()
+            raise
+        self._writer = w
+
+    def on_steps(self, block: StepBlock) -> None:
+        if self._writer is not None:
+            self._writer.call("steps", block)
+
+    def on_finish(self, result: TrackResult | None, error: BaseException | None = None) -> None:
+        w, self._writer = self._writer, None
+        if w is None:
+            return
+        try:
+            problems = w.call("finish", (result, _portable(error)))
+        except BaseException:
+            w.close()
+            raise
+        _release(w)
+        if problems:
+            raise problems[0]
+
+
+# --------------------------------------------------------------------------------------------
+# the writer process
+# --------------------------------------------------------------------------------------------
+def _make(spec: SinkSpec) -> Sink:
+    kind, path, options = spec
+    if kind == "mcap":
+        from pipeline.logs.mcap_sink import McapSink
+
+        return McapSink(Path(path), **options)
+    if kind == "rrd":
+        from pipeline.logs.rerun_sink import RerunSink
+
+        return RerunSink(Path(path), **options)
+    raise ValueError(f"logs: unknown sink kind {kind!r}")
+
+
+def _gone() -> None:
+    """The parent is gone: exit at once, leaving the files as a killed run leaves them (a sink
+    dropped on the way out would finish its file)."""
+    os._exit(0)
+
+
+def _answer(conn: Connection, value: Any = None, error: BaseException | None = None) -> None:
+    """Send the answer; an error that does not pickle is sent as a ``RuntimeError`` naming it."""
+    if error is not None and not _pickles(error):
+        error = RuntimeError(f"{type(error).__name__}: {error}")
+    try:
+        conn.send(("ok", value) if error is None else ("error", error))
+    except OSError:
+        _gone()
+
+
+def _finish(sinks: Sequence[Sink], result: TrackResult | None, error: BaseException | None) -> list[BaseException]:
+    """Finish every sink with the run's ``result`` and ``error``; what they raised."""
+    problems: list[BaseException] = []
+    for sink in sinks:
+        try:
+            sink.on_finish(result, error)
+        except Exception as exc:  # each sink is finished; the caller gets every problem
+            problems.append(exc)
+    return problems
+
+
+def serve(conn: Connection) -> None:
+    """Run the sinks of one run after another as the parent asks; exit at the end of the pipe."""
+    sinks: list[Sink] = []
+    while True:
+        try:
+            op, arg = conn.recv()
+        except (EOFError, OSError):
+            _gone()
+        try:
+            if op == "start":
+                specs, meta, drive = arg
+                sinks = []
+                try:
+                    for spec in specs:
+                        sink = _make(spec)
+                        sink.on_start(meta, drive)
+                        sinks.append(sink)
+                except BaseException as exc:
+                    _finish(sinks, None, exc)
+                    sinks = []
+                    raise
+                _answer(conn)
+            elif op == "steps":
+                for sink in sinks:
+                    sink.on_steps(arg)
+                _answer(conn)
+            elif op == "finish":
+                result, error = arg
+                problems, sinks = _finish(sinks, result, _rebuilt(error)), []
+                _answer(conn, problems if all(_pickles(p) for p in problems)
+                        else [RuntimeError(f"{type(p).__name__}: {p}") for p in problems])
+            else:
+                raise ValueError(f"logs: unknown writer call {op!r}")
+        except Exception as exc:  # handed to the parent, which ends the run with it
+            _answer(conn, error=exc)
+
+
+def _pickles(obj: Any) -> bool:
+    try:
+        pickle.loads(pickle.dumps(obj))
+    except Exception:  # any error of a third-party exception's pickling
+        return False
+    return True
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m pipeline.logs.writer_process FD``: serve the parent at the socket ``FD``."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    for sig in (signal.SIGINT, signal.SIGTERM):  # the run's own process stops the run and finishes the files
+        signal.signal(sig, signal.SIG_IGN)
+    conn = Connection(int(args[0]))
+    try:
+        serve(conn)
+    finally:
+        conn.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
