@@ -60,6 +60,7 @@ repair`` completes the file).
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import math
 import tempfile
@@ -67,6 +68,7 @@ import time
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
+import numba
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -76,7 +78,7 @@ from mcan.drive import Drive
 from mcan.tracker import TrackResult
 from pipeline.logs import rerun_columns as rc
 from pipeline.logs import rerun_live
-from pipeline.logs.activity import SnapshotBatch, cells
+from pipeline.logs.activity import SnapshotBatch
 from pipeline.logs.records import RunMeta, StepBlock, error_status, heading_deg, lonlat_transformer
 
 __all__ = ["COLORS", "FLIP", "PLOTS", "RERUN_VERSION", "SERIES", "THEME_BACKGROUNDS", "Piece", "RerunSink",
@@ -204,17 +206,43 @@ def torus_pieces(row0: np.ndarray, col0: np.ndarray, rows: np.ndarray, cols: np.
     (``wc``); each lies inside the sheet."""
     heights = (np.minimum(rows, size - row0), np.maximum(0, row0 + rows - size))  # wr = 0, 1
     widths = (np.minimum(cols, size - col0), np.maximum(0, col0 + cols - size))
-    label = None  # every value in piece 0: no window runs across an edge
-    if heights[1].any() or widths[1].any():
-        window, a, b = cells(rows, cols)
-        label = 2 * ((row0[window] + a) >= size) + ((col0[window] + b) >= size)
+    sizes = [int(np.dot(heights[p // 2], widths[p % 2])) for p in range(PIECES)]
+    if sizes[0] == values.size:  # no window runs across an edge: every value in piece 0
+        split, starts = values, [0, values.size, values.size, values.size, values.size]
+    else:
+        starts = [0, *itertools.accumulate(sizes)]
+        split = np.empty_like(values)
+        bits = f"u{values.itemsize}"  # the values' bits, moved as they are (the compiled loop has no float16)
+        _split_pieces(values.view(bits), np.asarray(rows, np.int64), np.asarray(cols, np.int64),
+                      heights[0].astype(np.int64), widths[0].astype(np.int64), np.array(starts[:PIECES], np.int64),
+                      split.view(bits))
     out = []
     for p in range(PIECES):
         wr, wc = divmod(p, 2)
         h, w = heights[wr], widths[wc]
         out.append(Piece((h > 0) & (w > 0), np.zeros_like(row0) if wr else row0, np.zeros_like(col0) if wc else col0,
-                         h, w, (values if p == 0 else values[:0]) if label is None else values[label == p]))
+                         h, w, split[starts[p] : starts[p + 1]]))
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _split_pieces(values: np.ndarray, rows: np.ndarray, cols: np.ndarray, h0: np.ndarray, w0: np.ndarray,
+                  starts: np.ndarray, out: np.ndarray) -> None:
+    """The values of consecutive row-major windows (``rows x cols``), piece by piece into ``out``
+    (piece ``p`` from ``starts[p]``, window by window, row by row): piece ``2 * wr + wc`` holds
+    the window rows from ``h0`` on (``wr = 1``) or before it, and the columns likewise (``w0``)."""
+    pos = starts.copy()
+    o = 0
+    for w in range(rows.size):
+        nc = cols[w]
+        for p in range(4):
+            a0, a1 = (h0[w], rows[w]) if p >= 2 else (0, h0[w])
+            b0, b1 = (w0[w], nc) if p % 2 else (0, w0[w])
+            for a in range(a0, a1):
+                for b in range(b0, b1):
+                    out[pos[p]] = values[o + a * nc + b]
+                    pos[p] += 1
+        o += rows[w] * nc
 
 
 def _ring_windows(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
