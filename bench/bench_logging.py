@@ -9,9 +9,9 @@ tracker alone (``tracker.run`` on the whole drive), snapshot every 10 steps: ``f
 ``.rrd``, activity snapshots) and
 ``light`` (MCAP + ``.rrd``, no activity). Each case is timed ``--repeats`` times, the cases
 interleaved, and the best time is kept (a shared 2-core machine; the median is printed too).
-The sinks write in their own thread while the tracker tracks, so the wall time counts what
-the second core hides; the process CPU time (all threads: the writer, Rerun's encoder) is
-reported beside it as ``cpu ratio``. ``logging_busy_core_slowdown`` says how far the second core
+The sinks write in a process of their own while the tracker tracks, so the wall time counts
+what the second core hides; the CPU time of both processes (all threads: the writer, Rerun's
+encoder) is reported beside it as ``cpu ratio``. ``logging_busy_core_slowdown`` says how far the second core
 is a core of its own: the tracker's time while another process keeps a core busy, over its time
 alone (where it is well above 1 the sinks' work adds to the wall time nearly in full).
 Writes ``outputs/bench/logging.json`` and merges ``logging_overhead_full``,
@@ -85,6 +85,23 @@ def mcap_topics(path: Path) -> dict[str, dict[str, float]]:
     return dict(sorted(out.items(), key=lambda kv: -kv[1]["mb"]))
 
 
+def writer_cpu() -> float:
+    """CPU time (s, all threads) of the writer processes this process keeps
+    (:mod:`pipeline.logs.writer_process`), so far."""
+    import psutil
+
+    from pipeline.logs import writer_process
+
+    total = 0.0
+    for w in list(writer_process._IDLE):
+        try:
+            t = psutil.Process(w.proc.pid).cpu_times()
+        except psutil.NoSuchProcess:
+            continue
+        total += t.user + t.system
+    return total
+
+
 def measure(repeats: int, k: int, config: TrackerConfig) -> dict[str, dict[str, float]]:
     """Best/median time and file sizes per case."""
     drive = load_kitti_drive(KITTI)
@@ -94,13 +111,13 @@ def measure(repeats: int, k: int, config: TrackerConfig) -> dict[str, dict[str, 
 
     def once(name: str, settings: LogSettings | None) -> tuple[float, float]:
         tracker.reset(x0=drive.x[0], y0=drive.y[0], heading0=drive.heading[0])
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0, w0 = time.perf_counter(), time.process_time(), writer_cpu()
         if settings is None:
             tracker.run(drive.v, drive.w)
         else:
             track_with_logs(tracker, drive, work / name.replace(", ", "_").replace(" ", "_"), settings,
                             run_meta={"seed": 0, "model": "multi"})
-        return time.perf_counter() - t0, time.process_time() - c0
+        return time.perf_counter() - t0, time.process_time() - c0 + writer_cpu() - w0
 
     for name, settings in cases.items():  # warm-up: imports, compiled code, first files
         once(name, settings)
