@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mcan.tracker import Tracker, TrackerConfig
-from pipeline.logs.activity import SnapshotBatch, cells
+from pipeline.logs.activity import SnapshotBatch
 from pipeline.logs.driver import recorded_snapshots
 from pipeline.logs.records import place
 
@@ -66,9 +66,6 @@ def test_select_concat_and_sheet_order(recorded: tuple) -> None:
     for k in range(packed.n_sheets):
         expect = np.concatenate([s.crops[k][2].ravel() for s in snaps])
         np.testing.assert_array_equal(data[starts[k] : starts[k + 1]], expect)
-    window, a, b = cells(np.array([2, 1]), np.array([3, 2]))
-    assert window.tolist() == [0] * 6 + [1] * 2 and a.tolist() == [0, 0, 0, 1, 1, 1, 0, 0]
-    assert b.tolist() == [0, 1, 2, 0, 1, 2, 0, 1]
 
 
 def test_bump_larger_than_window_is_left_to_the_cut_one_by_one() -> None:

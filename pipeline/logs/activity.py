@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from mcan.tracker import ActivityRecord, TrackResult
 from pipeline.logs.records import Snapshot
 
-__all__ = ["SnapshotBatch", "cells"]
+__all__ = ["SnapshotBatch"]
 
 Ints = NDArray[np.int64]
 
@@ -170,11 +170,6 @@ class SnapshotBatch:
                scale, out)
         return out
 
-    def cells(self) -> tuple[Ints, Ints, Ints]:
-        """Per value of :attr:`data`: its window (``snapshot * K + sheet``) and its row and column
-        within the window."""
-        return cells(self.rows.ravel(), self.cols.ravel())
-
     def by_sheet(self) -> tuple[NDArray[np.float32], Ints]:
         """:attr:`data` sheet by sheet (then snapshot by snapshot, row by row), and where each
         sheet's values start, ``(K + 1,)``."""
@@ -212,14 +207,3 @@ def _paint(data: NDArray[np.float32], row0: Ints, col0: Ints, rows: Ints, cols: 
             r = n - 1 - (row0[w] + a) % n
             for b in range(wd):
                 out[w, r, (col0[w] + b) % n] = np.uint8(np.rint(data[o + a * wd + b] * s))
-
-
-def cells(rows: Ints, cols: Ints) -> tuple[Ints, Ints, Ints]:
-    """Per value of consecutive row-major windows of ``rows x cols`` cells: its window (index
-    into ``rows``) and its row and column within the window."""
-    sizes = rows * cols
-    window = np.repeat(np.arange(sizes.size), sizes)
-    first = np.cumsum(sizes) - sizes
-    local = np.arange(int(sizes.sum())) - np.repeat(first, sizes)
-    width = cols[window]
-    return window, local // width, local % width
