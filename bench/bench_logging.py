@@ -93,9 +93,9 @@ def writer_cpu() -> float:
     from pipeline.logs import writer_process
 
     total = 0.0
-    for w in list(writer_process._IDLE):
+    for pid in writer_process.idle_pids():
         try:
-            t = psutil.Process(w.proc.pid).cpu_times()
+            t = psutil.Process(pid).cpu_times()
         except psutil.NoSuchProcess:
             continue
         total += t.user + t.system

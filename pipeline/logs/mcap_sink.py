@@ -131,6 +131,8 @@ _ACT = {f.name: f.number for f in pb.ActivityBlock.DESCRIPTOR.fields}
 _LINE_POSE = pb.field_number(LinePrimitive, "pose")
 _POSITION, _ORIENTATION = pb.field_number(Pose, "position"), pb.field_number(Pose, "orientation")
 _ENTITY_STAMP, _IMAGE_STAMP = pb.field_number(SceneEntity, "timestamp"), pb.field_number(RawImage, "timestamp")
+#: The ring drawing's entity fields after its timestamp (``/hd_ring``).
+_RING_ENTITY = SceneEntity(frame_id="map", id="hd_ring", frame_locked=False).SerializeToString()
 _TRANSFORMS = pb.field_number(FrameTransforms, "transforms")
 _TF_STAMP, _TF_TRANSLATION, _TF_ROTATION = (pb.field_number(FrameTransform, f)
                                             for f in ("timestamp", "translation", "rotation"))
@@ -420,11 +422,10 @@ class McapSink:
         curves = pb.points_blob(_POINTS, np.column_stack((rad * cos[at], rad * sin[at], np.zeros(at.size))))
         size = len(curves) // max(1, at.size)  # every point record has the same length
         ends = (np.cumsum(counts) * size).tolist()
-        entity = SceneEntity(frame_id="map", id="hd_ring", frame_locked=False).SerializeToString()
         out = []
         for i, (ns, px, py) in enumerate(zip(times, x.tolist(), y.tolist(), strict=True)):
             pose = pb.field_bytes(_LINE_POSE, pb.planar_pose(_POSITION, _ORIENTATION, px, py, 0.0))
-            body = b"".join((pb.timestamp(_ENTITY_STAMP, ns), entity,
+            body = b"".join((pb.timestamp(_ENTITY_STAMP, ns), _RING_ENTITY,
                              pb.field_bytes(_LINES, b"".join((self._ring_lines[0], pose,
                                                               curves[(ends[i - 1] if i else 0) : ends[i]]))),
                              pb.field_bytes(_LINES, self._ring_lines[1] + pose)))

@@ -38,7 +38,7 @@ from mcan.drive import Drive
 from mcan.tracker import TrackResult
 from pipeline.logs.records import RunMeta, Sink, StepBlock
 
-__all__ = ["ProcessSinks", "SinkSpec", "serve"]
+__all__ = ["ProcessSinks", "SinkSpec", "idle_pids", "serve"]
 
 #: One sink of the writer process: its kind (``"mcap"`` or ``"rrd"``), its file and its options
 #: (``McapSink(path, **options)``, ``RerunSink(path, **options)``).
@@ -98,6 +98,12 @@ def _acquire() -> _Writer:
                 return w
             w.close()
     return _Writer()
+
+
+def idle_pids() -> list[int]:
+    """PIDs of the writer processes kept for the next run (alive or not yet reaped)."""
+    with _LOCK:
+        return [w.proc.pid for w in _IDLE]
 
 
 def _release(w: _Writer) -> None:
@@ -192,10 +198,19 @@ def _gone() -> None:
     os._exit(0)
 
 
+def _sendable(error: BaseException) -> BaseException:
+    """``error``, or a ``RuntimeError`` naming it when it does not pickle (and unpickle)."""
+    try:
+        pickle.loads(pickle.dumps(error))
+    except Exception:  # any error of a third-party exception's pickling
+        return RuntimeError(f"{type(error).__name__}: {error}")
+    return error
+
+
 def _answer(conn: Connection, value: Any = None, error: BaseException | None = None) -> None:
-    """Send the answer; an error that does not pickle is sent as a ``RuntimeError`` naming it."""
-    if error is not None and not _pickles(error):
-        error = RuntimeError(f"{type(error).__name__}: {error}")
+    """Send the answer (an error as :func:`_sendable` makes it)."""
+    if error is not None:
+        error = _sendable(error)
     try:
         conn.send(("ok", value) if error is None else ("error", error))
     except OSError:
@@ -242,20 +257,11 @@ def serve(conn: Connection) -> None:
             elif op == "finish":
                 result, error = arg
                 problems, sinks = _finish(sinks, result, _rebuilt(error)), []
-                _answer(conn, problems if all(_pickles(p) for p in problems)
-                        else [RuntimeError(f"{type(p).__name__}: {p}") for p in problems])
+                _answer(conn, [_sendable(p) for p in problems])
             else:
                 raise ValueError(f"logs: unknown writer call {op!r}")
         except Exception as exc:  # handed to the parent, which ends the run with it
             _answer(conn, error=exc)
-
-
-def _pickles(obj: Any) -> bool:
-    try:
-        pickle.loads(pickle.dumps(obj))
-    except Exception:  # any error of a third-party exception's pickling
-        return False
-    return True
 
 
 def main(argv: Sequence[str] | None = None) -> int:
