@@ -84,7 +84,7 @@ def _line_cases(n: int = 361) -> tuple[Callable[[], bytes], Callable[[], bytes],
 
 def _tf_cases(n: int = 512) -> tuple[Callable[[], list[bytes]], Callable[[], list[bytes]], type[Message]]:
     """A block's ``/tf`` messages as the MCAP sink builds them: one per step, each with the estimate's
-    and the truth's transform, the whole block encoded at once (numpy byte matrices)."""
+    and the truth's transform, the whole block encoded in one compiled pass."""
     from pipeline.logs import mcap_sink as ms
 
     rng = np.random.default_rng(1)
@@ -92,17 +92,7 @@ def _tf_cases(n: int = 512) -> tuple[Callable[[], list[bytes]], Callable[[], lis
     ns = T0 + np.arange(n) * 100_000_000
 
     def fast() -> list[bytes]:
-        pose = tuple(pb.planar_poses(ms._TF_TRANSLATION, ms._TF_ROTATION, x[k], y[k], h[k]) for k in range(2))
-
-        def transforms(idx: np.ndarray, stamp: np.ndarray) -> np.ndarray:
-            cols = []
-            for frames, p in zip(ms._TF_FRAMES, pose, strict=True):
-                cols += [ms._const(idx.size, bytes((ms._TRANSFORMS << 3 | 2,
-                                                    stamp.shape[1] + len(frames) + ms._POSE_LEN))),
-                         stamp, ms._const(idx.size, frames), p[idx]]
-            return np.hstack(cols)
-
-        return ms._stamped_rows(ms._TF_STAMP, ns, transforms)
+        return ms.tf_messages(ns, (x[0], y[0], h[0]), (x[1], y[1], h[1]))
 
     def slow() -> list[bytes]:
         out = []

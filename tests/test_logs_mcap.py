@@ -508,25 +508,34 @@ def test_foxglove_layout_reads_this_projects_topics(full_run: tuple[Path, Any]) 
 
 
 def test_vectorised_encoders_equal_protobufs_own() -> None:
-    """The /tf and map-fix encoders (pb.timestamp_fields, pb.planar_poses) give the bytes the
-    official classes decode to the same times and poses, and that protobuf itself writes."""
+    """The /tf and map-fix encoders (pb.stamped_messages, pb.planar_poses) give the bytes
+    protobuf itself writes, which the official classes decode to the same times and poses,
+    before 1970 and at every varint length too."""
     from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 
     from pipeline.logs import pb
+    from pipeline.logs.mcap_sink import tf_messages
 
     rng = np.random.default_rng(11)
-    ns = np.concatenate(([0, 1, 999_999_999, 10**9, -1, -2_500_000_001], rng.integers(0, 2**62, 500),
-                         1_700_000_000_500_000_000 + 100_000_000 * np.arange(40)))
-    x, y, h = rng.normal(0.0, 500.0, (3, ns.size))
-    poses = pb.split_rows(pb.planar_poses(4, 5, x, y, h))
-    seen = 0
-    for idx, rows in pb.timestamp_fields(1, ns):
-        for i, stamp in zip(idx.tolist(), pb.split_rows(rows), strict=True):
-            got = FrameTransform.FromString(stamp + poses[i])
-            want = FrameTransform()
-            want.timestamp.FromNanoseconds(int(ns[i]))
-            want.translation.x, want.translation.y = x[i], y[i]
-            want.rotation.z, want.rotation.w = math.sin(h[i] / 2), math.cos(h[i] / 2)
-            assert got == want and stamp == FrameTransform(timestamp=want.timestamp).SerializeToString(), ns[i]
-            seen += 1
-    assert seen == ns.size
+    ns = np.concatenate(([0, 1, 999_999_999, 10**9, -1, -2_500_000_001, 2**63 - 1, -(2**63)],
+                         rng.integers(0, 2**62, 500), 1_700_000_000_500_000_000 + 100_000_000 * np.arange(40)))
+    x, y, h = rng.normal(0.0, 500.0, (3, 2, ns.size))
+    poses = pb.split_rows(pb.planar_poses(4, 5, x[0], y[0], h[0]))
+    stamped = pb.stamped_messages(1, ns, [pb.planar_poses(4, 5, x[0], y[0], h[0])])
+    tf = tf_messages(ns, (x[0], y[0], h[0]), (x[1], y[1], h[1]))
+    assert len(stamped) == len(tf) == ns.size
+    for i, t in enumerate(ns.tolist()):
+        want = FrameTransform()
+        want.timestamp.FromNanoseconds(t)
+        stamp = FrameTransform(timestamp=want.timestamp).SerializeToString()
+        want.translation.x, want.translation.y = x[0, i], y[0, i]
+        want.rotation.z, want.rotation.w = math.sin(h[0, i] / 2), math.cos(h[0, i] / 2)
+        assert stamped[i] == stamp + poses[i] and FrameTransform.FromString(stamped[i]) == want, t
+        msg = FrameTransforms()
+        for k, child in enumerate(("base_link", "truth")):
+            f = msg.transforms.add(parent_frame_id="map", child_frame_id=child)
+            f.timestamp.FromNanoseconds(t)
+            f.translation.x, f.translation.y = x[k, i], y[k, i]
+            f.rotation.z, f.rotation.w = math.sin(h[k, i] / 2), math.cos(h[k, i] / 2)
+        assert tf[i] == msg.SerializeToString(), t

@@ -305,20 +305,10 @@ class McapSink:
         """``/tf`` and the map fixes at the steps ``at`` (indices into the block)."""
         meta = self._meta
         assert meta is not None
-        n, times = at.size, ns[at].tolist()
-        pose = (pb.planar_poses(_TF_TRANSLATION, _TF_ROTATION, b.est_x[at], b.est_y[at], b.est_heading[at]),
-                pb.planar_poses(_TF_TRANSLATION, _TF_ROTATION, b.true_x[at], b.true_y[at], b.true_heading[at]))
-
-        def transforms(idx: np.ndarray, stamp: np.ndarray) -> np.ndarray:
-            """Rows of two FrameTransform fields (their lengths < 128: one byte)."""
-            cols = []
-            for frames, p in zip(_TF_FRAMES, pose, strict=True):
-                cols += [_const(idx.size, bytes((_TRANSFORMS << 3 | 2, stamp.shape[1] + len(frames) + _POSE_LEN))),
-                         stamp, _const(idx.size, frames), p[idx]]
-            return np.hstack(cols)
-
+        n, times, stamps = at.size, ns[at].tolist(), ns[at]
         log = self._ch["/tf"].base.log
-        for t, msg in zip(times, _stamped_rows(_TF_STAMP, ns[at], transforms), strict=True):
+        for t, msg in zip(times, tf_messages(stamps, (b.est_x[at], b.est_y[at], b.est_heading[at]),
+                                             (b.true_x[at], b.true_y[at], b.true_heading[at])), strict=True):
             log(msg, t, None)
         if self._to_lonlat is None or n == 0:
             return
@@ -329,13 +319,9 @@ class McapSink:
             rec = np.empty(n, _LATLON)
             rec["lat_tag"], rec["lon_tag"] = _LAT_TAG, _LON_TAG
             rec["lat"], rec["lon"] = lat[k * n : (k + 1) * n], lon[k * n : (k + 1) * n]
-            latlon = rec.view(np.uint8).reshape(n, -1)
-
-            def fix(idx: np.ndarray, stamp: np.ndarray, _f: bytes = frame, _ll: np.ndarray = latlon) -> np.ndarray:
-                return np.hstack((stamp, _const(idx.size, _f), _ll[idx]))
-
             log = self._ch[topic].base.log
-            for t, msg in zip(times, _stamped_rows(_FIX_STAMP, ns[at], fix), strict=True):
+            for t, msg in zip(times, pb.stamped_messages(_FIX_STAMP, stamps, (frame, rec.view(np.uint8))),
+                              strict=True):
                 log(msg, t, None)
 
     def _metrics(self, b: StepBlock, ns: np.ndarray, tick: np.ndarray) -> None:
@@ -463,19 +449,15 @@ def _drawn(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(np.repeat(one_run, counts), at % n, at), counts
 
 
-def _const(n: int, data: bytes) -> np.ndarray:
-    """``data`` as ``n`` equal rows of a byte matrix."""
-    return np.broadcast_to(np.frombuffer(data, np.uint8), (n, len(data)))
-
-
-def _stamped_rows(number: int, ns: np.ndarray, build: Any) -> list[bytes]:
-    """One message per time of ``ns``: ``build(indices, stamps)`` gives the byte rows of the
-    messages at ``indices`` from their timestamp fields (``number``), grouped by length."""
-    out = [b""] * ns.size
-    for idx, stamp in pb.timestamp_fields(number, ns):
-        for i, row in zip(idx.tolist(), pb.split_rows(build(idx, stamp)), strict=True):
-            out[i] = row
-    return out
+def tf_messages(ns: np.ndarray, estimate: tuple[np.ndarray, np.ndarray, np.ndarray],
+                truth: tuple[np.ndarray, np.ndarray, np.ndarray]) -> list[bytes]:
+    """``foxglove.FrameTransforms`` wire bytes, one message per time of ``ns`` (ns since the
+    epoch): ``map`` -> ``base_link`` at the ``estimate`` and ``map`` -> ``truth`` at the ``truth``
+    (each ``(x, y, heading)`` arrays: m, m, rad counter-clockwise from east)."""
+    parts: list[np.ndarray | bytes] = []
+    for frames, (x, y, h) in zip(_TF_FRAMES, (estimate, truth), strict=True):
+        parts += [frames, pb.planar_poses(_TF_TRANSLATION, _TF_ROTATION, x, y, h)]
+    return pb.stamped_messages(_TF_STAMP, ns, parts, (0, 2, 4), _TRANSFORMS)  # a transform: frames, pose
 
 
 @functools.lru_cache(maxsize=32)

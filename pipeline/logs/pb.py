@@ -6,9 +6,10 @@ standard wire format directly (field numbers are read from the official descript
 cannot drift, except those of ``foxglove.Vector3``/``Point3``/``Quaternion`` and
 ``google.protobuf.Timestamp``, fixed for good); the tests decode every message with the official
 classes. ``python bench/bench_pb.py`` (part of ``make bench``) checks that both give
-equal messages and times them: a 500-pose path 12x, a block's 512 ``/tf`` messages 8.6x and a
-361-point ring line 13-73x faster than protobuf's classes (a shared 2-core machine; the ratios
-go to ``bench.json`` as ``pb_speedup_*``).
+equal messages and times them: a 500-pose path 14x, a block's 512 ``/tf`` messages 26x
+(:func:`stamped_messages`, one compiled pass) and a 361-point ring line 17x faster than
+protobuf's classes (one run on a shared 2-core machine; the ratios go to ``bench.json`` as
+``pb_speedup_*``).
 
 Project messages (schemas embedded in the MCAP, so Foxglove, Rerun and ``mcap_protobuf``
 decode them without any generated code):
@@ -33,10 +34,13 @@ decode them without any generated code):
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import struct
+from collections.abc import Sequence
 from typing import Any
 
+import numba
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.message import Message
@@ -56,8 +60,8 @@ __all__ = [
     "points_blob",
     "poses_blob",
     "split_rows",
+    "stamped_messages",
     "timestamp",
-    "timestamp_fields",
     "varint",
 ]
 
@@ -274,44 +278,86 @@ def planar_poses(translation: int, rotation: int, x: np.ndarray, y: np.ndarray, 
     return rec.view(np.uint8).reshape(-1, _PLANAR.size)
 
 
-def _varints(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Varints of non-negative integers: ``(n, 10)`` bytes (left-aligned) and their lengths."""
-    v = v.astype(np.uint64)
-    length = np.ones(v.shape, np.int64)
-    top = int(v.max()) if v.size else 0
-    for j in range(1, 10):
-        if top < 1 << (7 * j):
-            break
-        length += v >= np.uint64(1 << (7 * j))
-    out = np.zeros((v.size, 10), np.uint8)
-    for j in range(int(length.max()) if v.size else 0):
-        low = ((v >> np.uint64(7 * j)) & np.uint64(0x7F)).astype(np.uint8)
-        out[:, j] = low | ((j < length - 1).astype(np.uint8) << 7)
-    return out, length
+@numba.njit(cache=True, nogil=True)
+def _put_varint(out: np.ndarray, p: int, tag: int, value: int) -> int:
+    """Write field ``tag`` (one byte) and the varint of ``value`` (int64, two's complement as
+    protobuf writes a negative int64) at ``out[p]``; the position after it."""
+    out[p] = tag
+    p += 1
+    u = np.uint64(value)
+    while u >= np.uint64(0x80):
+        out[p] = np.uint8((u & np.uint64(0x7F)) | np.uint64(0x80))
+        u >>= np.uint64(7)
+        p += 1
+    out[p] = np.uint8(u)
+    return p + 1
 
 
-def timestamp_fields(number: int, ns: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """:func:`timestamp` of every element of ``ns``, grouped by length: ``(indices, fields)`` with
-    ``fields`` an ``(len(indices), w)`` byte matrix (tag, length, body; field ``number`` < 16)."""
-    ns = np.asarray(ns, dtype=np.int64)
-    if number >= 16:
-        raise ValueError(f"timestamp_fields: field number {number} >= 16 (use timestamp)")
-    before = ns < 0  # before 1970: one by one (10-byte varints)
-    out = [(np.array([i]), np.frombuffer(timestamp(number, int(ns[i])), np.uint8)[None, :])
-           for i in np.flatnonzero(before).tolist()]
-    sec, nanos = np.divmod(np.maximum(ns, 0), 1_000_000_000)
-    (sv, sl), (nv, nl) = _varints(sec), _varints(nanos)
-    sl, nl = np.where(sec > 0, sl, 0), np.where(nanos > 0, nl, 0)
-    for a, b in sorted(set(zip(sl[~before].tolist(), nl[~before].tolist(), strict=True))):
-        idx = np.flatnonzero((sl == a) & (nl == b) & ~before)
-        k = (a + 1 if a else 0) + (b + 1 if b else 0)
-        cols = [np.full((idx.size, 1), number << 3 | 2, np.uint8), np.full((idx.size, 1), k, np.uint8)]
-        if a:
-            cols += [np.full((idx.size, 1), 0x08, np.uint8), sv[idx, :a]]
-        if b:
-            cols += [np.full((idx.size, 1), 0x10, np.uint8), nv[idx, :b]]
-        out.append((idx, np.hstack(cols)))
-    return out
+@numba.njit(cache=True, nogil=True)
+def _stamped(number: int, ns: np.ndarray, parts: Any, groups: np.ndarray, wrap: int,
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """The bytes of :func:`stamped_messages`, one after the other, and where each message starts
+    (``n + 1`` offsets)."""
+    n, k = ns.size, groups.size - 1
+    width = 0
+    for q in range(len(parts)):
+        width += parts[q].shape[1]
+    out = np.empty(n * (width + k * 21), np.uint8)  # a stamp field is at most 19 bytes, a wrap 2
+    offsets = np.empty(n + 1, np.int64)
+    stamp = np.empty(24, np.uint8)
+    p = 0
+    for i in range(n):
+        offsets[i] = p
+        sec = ns[i] // 1_000_000_000  # floor: nanos >= 0 before 1970 too
+        nanos = ns[i] - sec * 1_000_000_000
+        m = 2
+        if sec != 0:
+            m = _put_varint(stamp, m, 0x08, sec)
+        if nanos != 0:
+            m = _put_varint(stamp, m, 0x10, nanos)
+        stamp[0], stamp[1] = number << 3 | 2, m - 2
+        for j in range(k):
+            if wrap > 0:
+                size = m
+                for q in range(groups[j], groups[j + 1]):
+                    size += parts[q].shape[1]
+                if size >= 128:
+                    raise ValueError("stamped_messages: a wrapped part of 128 bytes or more")
+                out[p], out[p + 1] = wrap << 3 | 2, size
+                p += 2
+            for c in range(m):
+                out[p + c] = stamp[c]
+            p += m
+            for q in range(groups[j], groups[j + 1]):
+                part = parts[q]
+                r = i if part.shape[0] > 1 else 0
+                for c in range(part.shape[1]):
+                    out[p + c] = part[r, c]
+                p += part.shape[1]
+    offsets[n] = p
+    return out[:p], offsets
+
+
+def stamped_messages(number: int, ns: np.ndarray, parts: Sequence[np.ndarray | bytes],
+                     groups: Sequence[int] | None = None, wrap: int = 0) -> list[bytes]:
+    """One message per element of ``ns`` (ns since the Unix epoch), encoded in one compiled pass.
+
+    ``parts`` are byte matrices with a row per message, or ``bytes`` that every message holds.
+    Message ``i`` is, for each group ``j`` of parts (``parts[groups[j]:groups[j + 1]]``; one
+    group of all of them without ``groups``): the :func:`timestamp` field ``number`` of
+    ``ns[i]``, then row ``i`` of each part of the group; with ``wrap`` > 0 each group is itself
+    a sub-message field ``wrap`` (e.g. the ``transforms`` of a ``FrameTransforms``, a
+    ``FrameTransform`` each). Field numbers < 16; a wrapped group is shorter than 128 bytes.
+    """
+    if not 0 < number < 16 or not 0 <= wrap < 16:
+        raise ValueError(f"stamped_messages: field numbers must be below 16, got {number} and {wrap}")
+    ns = np.asarray(ns, np.int64).reshape(-1)
+    mats = tuple(np.frombuffer(p, np.uint8).reshape(1, -1).copy() if isinstance(p, bytes)
+                 else np.ascontiguousarray(p, dtype=np.uint8).reshape(ns.size, -1) for p in parts)
+    cuts = np.array([0, len(mats)] if groups is None else groups, np.int64)
+    buf, offsets = _stamped(number, ns, mats, cuts, wrap)
+    data, at = buf.tobytes(), offsets.tolist()
+    return [data[a:b] for a, b in itertools.pairwise(at)]
 
 
 def split_rows(rows: np.ndarray) -> list[bytes]:
