@@ -1,4 +1,5 @@
-"""The blocks fit the writer: a writer that keeps up gets short blocks, a slow one long ones."""
+"""The blocks fit the writer: a writer that keeps up gets blocks of about GATHER_STEPS and short
+ones at the end, a slow one long ones."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pytest
 from mcan.drive import Drive
 from mcan.tracker import Tracker, TrackerConfig
 from pipeline.logs import BLOCK_STEPS, LogSettings, track_with_logs
-from pipeline.logs.driver import HANDOVER_STEPS
+from pipeline.logs.driver import GATHER_STEPS, HANDOVER_STEPS
 
 N_STEPS = 12_000
 
@@ -50,10 +51,15 @@ def _blocks(drive: Drive, tmp: Path, delay: float) -> list[int]:
     return [s.size for s in sink.steps]
 
 
-def test_a_writer_that_keeps_up_gets_short_blocks(drive: Drive, tmp_path: Path) -> None:
+def test_a_writer_that_keeps_up_gets_gathered_blocks_and_short_ones_at_the_end(drive: Drive, tmp_path: Path) -> None:
     sizes = _blocks(drive, tmp_path, 0.0)
-    assert len(sizes) >= N_STEPS // (2 * HANDOVER_STEPS)
-    assert sorted(sizes)[len(sizes) // 2] <= 2 * HANDOVER_STEPS  # most blocks are handed over at once
+    starts = np.cumsum([0, *sizes[:-1]])
+    middle = [n for n, s in zip(sizes, starts, strict=True) if s + n < N_STEPS - GATHER_STEPS]
+    end = [n for n, s in zip(sizes, starts, strict=True) if s >= N_STEPS - GATHER_STEPS]
+    assert len(middle) >= N_STEPS // (2 * GATHER_STEPS)
+    # each handed over once GATHER_STEPS wait (the first also holds the start pose)
+    assert all(GATHER_STEPS <= n <= GATHER_STEPS + HANDOVER_STEPS + 1 for n in middle), middle
+    assert len(end) >= GATHER_STEPS // (2 * HANDOVER_STEPS) and max(end) <= 2 * HANDOVER_STEPS + 1, end
 
 
 def test_a_slow_writer_gets_long_blocks(drive: Drive, tmp_path: Path) -> None:

@@ -4,10 +4,12 @@ A :class:`~mcan.tracker.Tracker` records the ``full`` level's snapshots inside i
 loop (:meth:`~mcan.tracker.Tracker.run_recorded`) and is called :data:`HANDOVER_STEPS` steps
 at a time; any other tracker is run one snapshot interval at a time and its snapshots cut from
 its state. The blocks fit the writer: the poses tracked so far are handed over as soon as the
-writer is idle (at least :data:`HANDOVER_STEPS` of them), and at the latest when
-:data:`BLOCK_STEPS` poses or :data:`FLUSH_SECONDS` of wall time wait. A writer that keeps up
-gets short blocks (little is left to write when tracking ends); a slower one gets longer
-blocks, each written while the next is tracked, so that its cost per block is paid less often.
+writer is idle and :data:`GATHER_STEPS` of them wait (:data:`HANDOVER_STEPS` in the run's last
+:data:`GATHER_STEPS` steps), and at the latest when :data:`BLOCK_STEPS` poses or
+:data:`FLUSH_SECONDS` of wall time wait. A writer that keeps up gets blocks of about
+:data:`GATHER_STEPS`, and short ones at the end (little is left to write when tracking ends);
+a slower one gets longer blocks, each written while the next is tracked, so that its cost per
+block is paid less often.
 """
 
 from __future__ import annotations
@@ -40,6 +42,12 @@ __all__ = ["MCAP_NAME", "RRD_NAME", "signals_deferred", "take_snapshot", "track_
 #: Most steps per tracker call while a run is logged: after each call a block is handed over if
 #: the writer is idle (see :meth:`_LoggedRun.track`), so the writer waits at most this long.
 HANDOVER_STEPS = 256
+#: Steps a block gathers before an idle writer gets it, except in the run's last this many
+#: steps, where :data:`HANDOVER_STEPS` do. A block costs the sinks a fixed amount besides its
+#: rows (a Rerun chunk per entity, ten to thirty of them, about 0.4 ms each, whether it holds 64
+#: rows or 1024), so long blocks cost less; short ones at the end leave little to write once
+#: the tracking ends.
+GATHER_STEPS = 1024
 
 
 MCAP_NAME = "run.mcap"
@@ -419,7 +427,8 @@ class _LoggedRun:
                 lo = hi
                 writer.check()
                 waiting = stream.n_poses - stream.sent_poses
-                if (writer.idle and waiting >= HANDOVER_STEPS) or stream.due(FLUSH_SECONDS, BLOCK_STEPS):
+                least = HANDOVER_STEPS if total - lo < GATHER_STEPS else GATHER_STEPS
+                if (writer.idle and waiting >= least) or stream.due(FLUSH_SECONDS, BLOCK_STEPS):
                     self.deliver()
                 elif writer.is_started:
                     self.show()
