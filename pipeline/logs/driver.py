@@ -312,10 +312,12 @@ def _make_sinks(out_dir: Path, settings: LogSettings) -> list[Sink]:
     from pipeline.logs.writer_process import ProcessSinks, SinkSpec
 
     specs: list[SinkSpec] = []
-    if settings.mcap:
-        specs.append(("mcap", str(out_dir / MCAP_NAME), {"compression": settings.compression}))
+    # The .rrd first: Rerun encodes and writes a block in threads of its own, which work while
+    # the MCAP is written (the writer finishes the sinks in the reverse order).
     if settings.rerun:
         specs.append(("rrd", str(out_dir / RRD_NAME), {"float16": settings.rrd_float16}))
+    if settings.mcap:
+        specs.append(("mcap", str(out_dir / MCAP_NAME), {"compression": settings.compression}))
     return [ProcessSinks(specs)] if specs else []
 
 

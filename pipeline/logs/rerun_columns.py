@@ -9,6 +9,7 @@ the tests read every one of them back with Rerun's reader.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -16,8 +17,8 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
-__all__ = ["FLOAT_CHANNELS", "blobs", "column", "geo_strips", "image_formats", "latlon", "packed_blobs", "scalars",
-           "strings", "strips", "vectors"]
+__all__ = ["FLOAT_CHANNELS", "TimeColumn", "blobs", "column", "geo_strips", "image_formats", "latlon", "packed_blobs",
+           "scalars", "strings", "strips", "time_columns", "vectors"]
 
 
 def _type(batch: Any) -> pa.DataType:
@@ -58,16 +59,57 @@ class _Batch:
         return self.array
 
 
-def column(descriptor: rr.ComponentDescriptor, array: pa.Array, lengths: Sequence[int] | np.ndarray | None = None,
-           ) -> rr.ComponentColumn:
+def _int32(values: np.ndarray) -> pa.Array:
+    """An int32 numpy array as an Arrow array, without copying (a third of ``pa.array``'s cost)."""
+    v = np.ascontiguousarray(values, dtype=np.int32)
+    return pa.Array.from_buffers(pa.int32(), v.size, [None, pa.py_buffer(v)])
+
+
+@functools.lru_cache(maxsize=64)
+def _uniform_offsets(rows: int, width: int) -> pa.Array:
+    return _int32(np.arange(rows + 1, dtype=np.int32) * width)
+
+
+def column(descriptor: rr.ComponentDescriptor, array: pa.Array,
+           lengths: int | Sequence[int] | np.ndarray | None = None) -> rr.ComponentColumn:
     """A column of ``array`` for ``descriptor`` (e.g. ``rr.Points2D.descriptor_positions()``):
-    one row per element, or rows of ``lengths`` elements."""
-    if lengths is None:
-        offsets = np.arange(len(array) + 1, dtype=np.int32)
+    one row per element, rows of ``lengths`` elements each (an int), or of ``lengths[i]``
+    elements."""
+    if lengths is None or isinstance(lengths, int):
+        width = 1 if lengths is None else lengths
+        offsets = _uniform_offsets(len(array) // width if width else 0, width)
     else:
-        offsets = np.zeros(len(lengths) + 1, np.int32)
-        np.cumsum(lengths, out=offsets[1:])
+        at = np.zeros(len(lengths) + 1, np.int32)
+        np.cumsum(lengths, out=at[1:])
+        offsets = _int32(at)
+    # Arrow offsets: ComponentColumn passes them on to pa.ListArray.from_arrays, which takes either
     return rr.ComponentColumn(descriptor, _Batch(descriptor, array), offsets=offsets)
+
+
+class TimeColumn:
+    """A timeline's column (Rerun's ``TimeColumnLike``) of a ready Arrow array."""
+
+    __slots__ = ("array", "name")
+
+    def __init__(self, name: str, array: pa.Array) -> None:
+        self.name, self.array = name, array
+
+    def timeline_name(self) -> str:
+        return self.name
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+def time_columns(steps: np.ndarray, ns: np.ndarray) -> list[TimeColumn]:
+    """The ``step`` (sequence) and ``time`` (timestamp, ns since the epoch) timelines of rows at
+    ``steps`` and times ``ns``, as ``rr.TimeColumn("step", sequence=...)`` and
+    ``rr.TimeColumn("time", timestamp=...)`` give them, without their conversions."""
+    out = []
+    for name, kind, values in (("step", pa.int64(), steps), ("time", pa.timestamp("ns"), ns)):
+        v = np.ascontiguousarray(values, dtype=np.int64)
+        out.append(TimeColumn(name, pa.Array.from_buffers(kind, v.size, [None, pa.py_buffer(v)])))
+    return out
 
 
 def vectors(values: np.ndarray) -> pa.Array:

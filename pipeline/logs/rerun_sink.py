@@ -507,12 +507,11 @@ class RerunSink:
             labels=["truth", "estimate"], show_labels=False), static=True)
 
     # ----------------------------------------------------------------------------------------
-    def _idx(self, steps: np.ndarray) -> list[rr.TimeColumn]:
+    def _idx(self, steps: np.ndarray) -> list[rc.TimeColumn]:
         assert self._meta is not None
-        return [rr.TimeColumn("step", sequence=steps),
-                rr.TimeColumn("time", timestamp=self._meta.step_ns(steps).astype("datetime64[ns]"))]
+        return rc.time_columns(steps, self._meta.step_ns(steps))
 
-    def _put(self, entity: str, indexes: list[rr.TimeColumn], *columns: rr.ComponentColumn) -> None:
+    def _put(self, entity: str, indexes: list[rc.TimeColumn], *columns: rr.ComponentColumn) -> None:
         """Queue the columns of one entity as a chunk; :meth:`on_steps` sends the block's chunks."""
         self._chunks.append(Chunk.from_columns(entity, indexes, columns))
 
@@ -524,7 +523,7 @@ class RerunSink:
         idx = self._idx(b.steps)
         deg = 180.0 / math.pi
         pos = np.column_stack((b.true_x, b.true_y, b.est_x, b.est_y)).reshape(-1, 2)  # truth, estimate per step
-        self._put("/world/view/position", idx, rc.column(_D["positions"], rc.vectors(pos), np.full(len(b), 2)))
+        self._put("/world/view/position", idx, rc.column(_D["positions"], rc.vectors(pos), 2))
         moved = b.scale_index >= 0
         heading = heading_deg(np.column_stack((b.est_heading, b.true_heading)))
         values = np.column_stack((b.error, heading, b.heading_error * deg,
@@ -533,7 +532,7 @@ class RerunSink:
         for entity, _, series, _, _ in PLOTS:
             cols = values[:, first : first + len(series)]
             first += len(series)
-            self._put(entity, idx, rc.column(_D["scalars"], rc.scalars(cols), np.full(len(b), len(series))))
+            self._put(entity, idx, rc.column(_D["scalars"], rc.scalars(cols), len(series)))
         self._events(b)
         if b.activity is not None:
             self._snapshots(b.activity)
@@ -567,7 +566,7 @@ class RerunSink:
             elon, elat = self._to_lonlat.transform(b.est_x + meta.origin[0], b.est_y + meta.origin[1])
             fixes = np.column_stack((lat, lon, elat, elon)).reshape(-1, 2)
             self._put("/geo/position", self._idx(b.steps),
-                      rc.column(_D["geo_positions"], rc.latlon(fixes), np.full(len(b), 2)))
+                      rc.column(_D["geo_positions"], rc.latlon(fixes), 2))
             gpts = np.vstack((*self._geo_path[-1:], np.column_stack((elat[at], elon[at]))))
             self._geo_path = [gpts[-1:]]
             self._put(f"/geo/estimate/path/{self._segments}", idx,
@@ -587,7 +586,7 @@ class RerunSink:
         marks = np.full((len(b.events), 2), np.nan)
         for i, e in enumerate(b.events):
             marks[i, 0 if e.kind == "scale" else 1] = e.sheet
-        self._put("/marks", idx, rc.column(_D["scalars"], rc.scalars(marks), np.full(len(b.events), 2)))
+        self._put("/marks", idx, rc.column(_D["scalars"], rc.scalars(marks), 2))
 
     def _snapshots(self, t: SnapshotBatch) -> None:
         """The bump windows (cut into the pieces that lie inside the sheet: the sheet is a

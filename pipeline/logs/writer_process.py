@@ -218,9 +218,11 @@ def _answer(conn: Connection, value: Any = None, error: BaseException | None = N
 
 
 def _finish(sinks: Sequence[Sink], result: TrackResult | None, error: BaseException | None) -> list[BaseException]:
-    """Finish every sink with the run's ``result`` and ``error``; what they raised."""
+    """Finish every sink with the run's ``result`` and ``error``, the last one first (a sink
+    that writes in threads of its own comes first: they end its last block meanwhile); what
+    they raised."""
     problems: list[BaseException] = []
-    for sink in sinks:
+    for sink in reversed(sinks):
         try:
             sink.on_finish(result, error)
         except Exception as exc:  # each sink is finished; the caller gets every problem
