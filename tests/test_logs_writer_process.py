@@ -1,5 +1,5 @@
-"""The file sinks in a writer process: files read back whole, the process is kept and replaced,
-errors and the run's status cross the process boundary."""
+"""The file sinks in writer processes (one per file): files read back whole, the processes are
+kept and replaced, errors and the run's status cross the process boundary."""
 
 from __future__ import annotations
 
@@ -56,28 +56,30 @@ def _whole(out: Path) -> np.ndarray:
 def test_runs_are_written_by_a_kept_process(tracker: Tracker, drive: Drive, tmp_path: Path) -> None:
     _run(tracker, drive, tmp_path / "a")
     np.testing.assert_array_equal(_whole(tmp_path / "a"), np.arange(N_STEPS + 1))
-    pids = _idle_pids()
-    assert pids and os.getpid() not in pids  # the files were written by another process, now idle
+    pids = sorted(_idle_pids())
+    # each file was written by a process of its own, now idle
+    assert len(set(pids)) == 2 and os.getpid() not in pids
     _run(tracker, drive, tmp_path / "b")
     np.testing.assert_array_equal(_whole(tmp_path / "b"), np.arange(N_STEPS + 1))
-    assert _idle_pids() == pids  # the same process wrote the next run
+    assert sorted(_idle_pids()) == pids  # the same processes wrote the next run
     dead = next(w for w in wp._IDLE if w.proc.pid == pids[0])
     os.kill(pids[0], signal.SIGKILL)  # a writer that died while idle is replaced
     dead.proc.wait()
     _run(tracker, drive, tmp_path / "c")
     np.testing.assert_array_equal(_whole(tmp_path / "c"), np.arange(N_STEPS + 1))
-    assert _idle_pids() and _idle_pids()[0] != pids[0]
+    assert len(_idle_pids()) == 2 and pids[0] not in _idle_pids() and pids[1] in _idle_pids()
 
 
 def test_the_writer_ignores_ctrl_c(tracker: Tracker, drive: Drive, tmp_path: Path) -> None:
     """Ctrl-C reaches the whole process group; the run's own process decides (here: the run goes on)."""
     _run(tracker, drive, tmp_path / "a")
-    pid = _idle_pids()[0]
-    os.kill(pid, signal.SIGINT)
-    os.kill(pid, signal.SIGTERM)
+    pids = sorted(_idle_pids())
+    for pid in pids:
+        os.kill(pid, signal.SIGINT)
+        os.kill(pid, signal.SIGTERM)
     _run(tracker, drive, tmp_path / "b")
     np.testing.assert_array_equal(_whole(tmp_path / "b"), np.arange(N_STEPS + 1))
-    assert _idle_pids() == [pid]
+    assert len(pids) == 2 and sorted(_idle_pids()) == pids
 
 
 @pytest.mark.parametrize("exc", [RuntimeError, KeyboardInterrupt])

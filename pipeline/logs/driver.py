@@ -307,17 +307,15 @@ class _Stream:
 
 
 def _make_sinks(out_dir: Path, settings: LogSettings) -> list[Sink]:
-    """The file sinks ``settings`` asks for, in a writer process of their own
+    """The file sinks ``settings`` asks for, each in a writer process of its own
     (:class:`~pipeline.logs.writer_process.ProcessSinks`)."""
     from pipeline.logs.writer_process import ProcessSinks, SinkSpec
 
     specs: list[SinkSpec] = []
-    # The .rrd first: Rerun encodes and writes a block in threads of its own, which work while
-    # the MCAP is written (the writer finishes the sinks in the reverse order).
-    if settings.rerun:
-        specs.append(("rrd", str(out_dir / RRD_NAME), {"float16": settings.rrd_float16}))
     if settings.mcap:
         specs.append(("mcap", str(out_dir / MCAP_NAME), {"compression": settings.compression}))
+    if settings.rerun:
+        specs.append(("rrd", str(out_dir / RRD_NAME), {"float16": settings.rrd_float16}))
     return [ProcessSinks(specs)] if specs else []
 
 

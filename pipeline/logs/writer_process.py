@@ -1,17 +1,18 @@
-"""The file sinks of a run in a process of their own.
+"""The file sinks of a run, each in a process of its own.
 
 The tracker's compiled loop releases the GIL, so a writer *thread* could write one block while
 the next is tracked; but on a machine whose two cores are not two whole cores, a thread of the
 tracker's own process doing the writing slows the tracker down by 1.3 to 1.8 times, while the
 same writing in another process leaves it at full speed (``bench/bench_logging.py`` measures
-both sides; ``docs/performance.md``). So the MCAP and Rerun sinks of a run live in a writer
-process: :class:`ProcessSinks` is the one sink the driver sees, and hands each call
-(``on_start``, ``on_steps``, ``on_finish``) to that process and waits for its answer there, in
-the driver's writer thread, which waits without holding the GIL.
+both sides; ``docs/performance.md``). So the MCAP and Rerun sinks of a run live in writer
+processes, one per file, which write a block side by side: :class:`ProcessSinks` is the one
+sink the driver sees, and hands each call (``on_start``, ``on_steps``, ``on_finish``) to every
+process at once and waits for all their answers, in the driver's writer thread, which waits
+without holding the GIL.
 
 A writer process (``python -m pipeline.logs.writer_process``) serves one run at a time and is
 kept for the next run of the same process (starting one costs its imports, about a second), so
-a worker that tracks many drives starts one. It ends when its parent does: it exits at the end
+a worker that tracks many drives starts one per file. It ends when its parent does: it exits at the end
 of its pipe. It ignores SIGINT and SIGTERM (Ctrl-C in a terminal reaches the whole process
 group): the run's own process decides, and finishes the files through it (status
 ``interrupted``). When the run's process dies without a word (``kill -9``), the writer sees the
@@ -61,8 +62,19 @@ class _Writer:
 
     def call(self, op: str, arg: Any) -> Any:
         """Send ``(op, arg)`` and return the answer; the process's error is raised here."""
+        self.send(op, arg)
+        return self.answer(op)
+
+    def send(self, op: str, arg: Any) -> None:
+        """Send ``(op, arg)``; :meth:`answer` waits for what it gives."""
         try:
             self.conn.send((op, arg))
+        except OSError as exc:
+            raise self._ended(op, exc) from exc
+
+    def answer(self, op: str) -> Any:
+        """The answer to the call ``op`` sent last; the process's error is raised here."""
+        try:
             status, value = self.conn.recv()
         except (EOFError, OSError) as exc:
             raise self._ended(op, exc) from exc
@@ -142,38 +154,78 @@ def _rebuilt(error: tuple[bool, str, str, int | None] | None) -> BaseException |
 
 
 class ProcessSinks:
-    """The sinks ``specs`` of one run, in a writer process (see the module's doc): one sink
-    standing for all of them. Each call waits for the process's answer and raises its error."""
+    """The sinks ``specs`` of one run, each in a writer process of its own (see the module's
+    doc): one sink standing for all of them. A call goes to every process at once and waits
+    for all their answers, then raises the first error."""
 
     def __init__(self, specs: Sequence[SinkSpec]) -> None:
         self.specs = list(specs)
-        self._writer: _Writer | None = None
+        self._writers: list[_Writer] = []
+
+    def _all(self, writers: Sequence[_Writer], op: str, args: Sequence[Any],
+             ) -> tuple[list[Any], list[tuple[_Writer, BaseException]]]:
+        """Send ``op`` with ``args[i]`` to writer ``i``, then collect the answers: the values
+        of those that answered, and ``(writer, error)`` of those that raised."""
+        sent = []
+        failed: list[tuple[_Writer, BaseException]] = []
+        for w, arg in zip(writers, args, strict=True):
+            try:
+                w.send(op, arg)
+                sent.append(w)
+            except RuntimeError as exc:
+                failed.append((w, exc))
+        values = []
+        for w in sent:
+            try:
+                values.append(w.answer(op))
+            except Exception as exc:  # every answer is read, so that each pipe stays in step
+                failed.append((w, exc))
+        return values, failed
 
     def on_start(self, meta: RunMeta, drive: Drive) -> None:
-        w = _acquire()
+        writers = [_acquire() for _ in self.specs]
+        _, failed = self._all(writers, "start", [([spec], meta, drive) for spec in self.specs])
+        if failed:
+            bad = {id(w) for w, _ in failed}
+            for w in writers:
+                if id(w) in bad:
+                    w.close()
+                else:
+                    self._abandon(w, failed[0][1])
+            raise failed[0][1]
+        self._writers = writers
+
+    def _abandon(self, w: _Writer, error: BaseException) -> None:
+        """Finish a writer's files as failed with ``error`` (another sink could not start)."""
         try:
-            w.call("start", (self.specs, meta, drive))
-        except BaseException:
+            w.call("finish", (None, _portable(error)))
+        except Exception:  # the start's error is the one raised
             w.close()
-            raise
-        self._writer = w
+            return
+        _release(w)
 
     def on_steps(self, block: StepBlock) -> None:
-        if self._writer is not None:
-            self._writer.call("steps", block)
+        if self._writers:
+            _, failed = self._all(self._writers, "steps", [block] * len(self._writers))
+            if failed:
+                raise failed[0][1]
 
     def on_finish(self, result: TrackResult | None, error: BaseException | None = None) -> None:
-        w, self._writer = self._writer, None
-        if w is None:
+        writers, self._writers = self._writers, []
+        if not writers:
             return
-        try:
-            problems = w.call("finish", (result, _portable(error)))
-        except BaseException:
-            w.close()
-            raise
-        _release(w)
-        if problems:
-            raise problems[0]
+        problems, failed = self._all(writers, "finish", [(result, _portable(error))] * len(writers))
+        bad = {id(w) for w, _ in failed}
+        for w in writers:
+            if id(w) in bad:
+                w.close()
+            else:
+                _release(w)
+        if failed:
+            raise failed[0][1]
+        for found in problems:
+            if found:
+                raise found[0]
 
 
 # --------------------------------------------------------------------------------------------
@@ -218,11 +270,9 @@ def _answer(conn: Connection, value: Any = None, error: BaseException | None = N
 
 
 def _finish(sinks: Sequence[Sink], result: TrackResult | None, error: BaseException | None) -> list[BaseException]:
-    """Finish every sink with the run's ``result`` and ``error``, the last one first (a sink
-    that writes in threads of its own comes first: they end its last block meanwhile); what
-    they raised."""
+    """Finish every sink with the run's ``result`` and ``error``; what they raised."""
     problems: list[BaseException] = []
-    for sink in reversed(sinks):
+    for sink in sinks:
         try:
             sink.on_finish(result, error)
         except Exception as exc:  # each sink is finished; the caller gets every problem
