@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import pytest
@@ -12,6 +13,17 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 KITTI_POSES = SHARED / "kitti" / "poses"
 PAPER_DRIVES = SHARED / "csn-paper"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Take Ctrl-C as a terminal delivers it, also when the suite was started in the background.
+
+    A shell without job control (``nohup make test &``, a script) starts its background
+    commands with SIGINT ignored, and the pipelines the tests start inherit that: the tests of
+    what Ctrl-C does would then test nothing (or wait for a stop that never comes).
+    """
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")

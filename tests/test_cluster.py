@@ -127,10 +127,11 @@ def test_every_listener_of_the_cluster_and_its_driver_is_on_loopback(tmp_path: P
 
 def test_sigterm_on_ray_finishes_the_files_exits_143_and_is_on_record(tmp_path: Path, cluster: str) -> None:
     run_dir = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline", "data.n_drives=2", "data.length_km=80", "progress=false",
-                             "tracking=off", "data.plot_map=false", "compute=ray", f"compute.address={cluster}",
-                             f"hydra.run.dir={run_dir}"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    # 80 km at 10 steps/s: tens of thousands of steps a drive, so the runs are mid-drive when SIGTERM comes
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline", "data.n_drives=2", "data.length_km=80", "data.dt=0.1",
+                             "progress=false", "tracking=off", "data.plot_map=false", "compute=ray",
+                             f"compute.address={cluster}", f"hydra.run.dir={run_dir}"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline and proc.poll() is None and len(list(run_dir.glob("logs/*/*/run.mcap"))) < 2:

@@ -452,12 +452,13 @@ def _live_main(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int
     """``python -m pipeline.live <args>`` in this process: its exit code and its stderr."""
     from pipeline.live import main
 
-    keep = signal.getsignal(signal.SIGTERM)
+    keep = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}  # main() installs its own
     try:
         with pytest.raises(SystemExit) as info:
             main(args)
     finally:
-        signal.signal(signal.SIGTERM, keep)
+        for s, h in keep.items():
+            signal.signal(s, h)
     return int(info.value.code or 0), capsys.readouterr().err
 
 

@@ -217,8 +217,10 @@ def _stop_a_run_with_two_workers(tmp: Path, sig: signal.Signals, to_group: bool)
     """Start a run with two worker processes, wait until both write run logs, then send ``sig``
     (to the whole process group, as a terminal's Ctrl-C does, or to the main process only)."""
     run_dir = tmp / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline", "data.n_drives=2", "data.length_km=80", "progress=false",
-                             "tracking=off", "data.plot_map=false", "compute.n_jobs=2", f"hydra.run.dir={run_dir}"],
+    # 80 km at 10 steps/s: tens of thousands of steps a drive, so the workers are mid-drive when the signal comes
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline", "data.n_drives=2", "data.length_km=80", "data.dt=0.1",
+                             "progress=false", "tracking=off", "data.plot_map=false", "compute.n_jobs=2",
+                             f"hydra.run.dir={run_dir}"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(tmp),
                             start_new_session=True)
     try:

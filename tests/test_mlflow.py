@@ -271,8 +271,13 @@ SLOW_RUN = [*TINY, "stages=[generate,tune]", "ga.generations=200"]
 def test_an_interrupted_run_is_killed_with_its_reason(tmp_path: Path) -> None:
     uri = store(tmp_path / "mlflow.db")
     proc = _start_pipeline(tmp_path, *SLOW_RUN, f"tracking.uri={uri}", f"hydra.run.dir={tmp_path / 'run'}")
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    try:
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:  # it did not stop: no run left behind for the tests after this one
+            proc.kill()
+            proc.communicate()
     assert proc.returncode == 130, err[-2000:]
     run = _wait_status(uri, "KILLED")
     assert run.info.status == "KILLED" and run.data.tags["status"] == "interrupted"
