@@ -7,9 +7,10 @@ The tracker is the one the pipeline ships: the ``multi`` model of the default co
 (:func:`pipeline.config.networks.tracker_configs`). The measure is the tracker loop with logs over the
 tracker alone (``tracker.run`` on the whole drive), snapshot every 10 steps: ``full`` (MCAP +
 ``.rrd``, activity snapshots) and
-``light`` (MCAP + ``.rrd``, no activity). Each case is timed ``--repeats`` times, the cases
+``light`` (MCAP + ``.rrd``, no activity), and the driver with a sink that writes nothing
+(``no sink``: what is left at the level without any file). Each case is timed ``--repeats`` times, the cases
 interleaved, and the best time is kept (a shared 2-core machine; the median is printed too).
-The sinks write in a process of their own while the tracker tracks, so the wall time counts
+The sinks write in processes of their own (one per file) while the tracker tracks, so the wall time counts
 what the second core hides; the CPU time of both processes (all threads: the writer, Rerun's
 encoder) is reported beside it as ``cpu ratio``. ``logging_busy_core_slowdown`` says how far the second core
 is a core of its own: the tracker's time while another process keeps a core busy, over its time
@@ -54,7 +55,23 @@ def _cases(k: int) -> dict[str, LogSettings | None]:
         "full, mcap only": LogSettings(level="full", snapshot_every=k, rerun=False),
         "full, mcap only, lz4": LogSettings(level="full", snapshot_every=k, rerun=False, compression="lz4"),
         "full, rrd only": LogSettings(level="full", snapshot_every=k, mcap=False),
+        "light, no sink": LogSettings(level="light", snapshot_every=k),
+        "full, no sink": LogSettings(level="full", snapshot_every=k),
     }
+
+
+class NoSink:
+    """A sink that writes nothing: the ``no sink`` cases time the driver alone (the tracker
+    called block by block, the blocks and snapshots it records), without any file."""
+
+    def on_start(self, meta: Any, drive: Any) -> None:
+        pass
+
+    def on_steps(self, block: Any) -> None:
+        pass
+
+    def on_finish(self, result: Any, error: Any = None) -> None:
+        pass
 
 
 def shipped_tracker() -> tuple[TrackerConfig, str]:
@@ -116,7 +133,8 @@ def measure(repeats: int, k: int, config: TrackerConfig) -> dict[str, dict[str, 
             tracker.run(drive.v, drive.w)
         else:
             track_with_logs(tracker, drive, work / name.replace(", ", "_").replace(" ", "_"), settings,
-                            run_meta={"seed": 0, "model": "multi"})
+                            run_meta={"seed": 0, "model": "multi"},
+                            sinks=[NoSink()] if name.endswith("no sink") else None)
         return time.perf_counter() - t0, time.process_time() - c0 + writer_cpu() - w0
 
     for name, settings in cases.items():  # warm-up: imports, compiled code, first files
@@ -214,6 +232,8 @@ def main() -> int:
         "logging_light_mcap_mb": rows["light"]["mcap_mb"],
         "logging_light_rrd_mb": rows["light"]["rrd_mb"],
         "logging_tracker_alone_ms": rows["off"]["best_s"] * 1e3,
+        "logging_driver_only_full": rows["full, no sink"]["ratio"],
+        "logging_driver_only_light": rows["light, no sink"]["ratio"],
         "logging_snapshot_every": args.snapshot_every,
         "logging_busy_core_slowdown": slowdown,
     }

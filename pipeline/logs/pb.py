@@ -6,10 +6,10 @@ standard wire format directly (field numbers are read from the official descript
 cannot drift, except those of ``foxglove.Vector3``/``Point3``/``Quaternion`` and
 ``google.protobuf.Timestamp``, fixed for good); the tests decode every message with the official
 classes. ``python bench/bench_pb.py`` (part of ``make bench``) checks that both give
-equal messages and times them: a 500-pose path 14x, a block's 512 ``/tf`` messages 26x
-(:func:`stamped_messages`, one compiled pass) and a 361-point ring line 17x faster than
-protobuf's classes (one run on a shared 2-core machine; the ratios go to ``bench.json`` as
-``pb_speedup_*``).
+equal messages and times them: a 500-pose path 10-14x, a block's 512 ``/tf`` messages
+22-26x (:func:`stamped_messages`, one compiled pass) and a 361-point ring line 10-17x faster
+than protobuf's classes (two runs on a shared 2-core machine; the ratios go to ``bench.json``
+as ``pb_speedup_*``).
 
 Project messages (schemas embedded in the MCAP, so Foxglove, Rerun and ``mcap_protobuf``
 decode them without any generated code):
