@@ -539,3 +539,5 @@ def test_vectorised_encoders_equal_protobufs_own() -> None:
             f.translation.x, f.translation.y = x[k, i], y[k, i]
             f.rotation.z, f.rotation.w = math.sin(h[k, i] / 2), math.cos(h[k, i] / 2)
         assert tf[i] == msg.SerializeToString(), t
+    none = np.zeros(0)
+    assert tf_messages(np.zeros(0, np.int64), (none, none, none), (none, none, none)) == []  # no step due

@@ -352,6 +352,8 @@ def stamped_messages(number: int, ns: np.ndarray, parts: Sequence[np.ndarray | b
     if not 0 < number < 16 or not 0 <= wrap < 16:
         raise ValueError(f"stamped_messages: field numbers must be below 16, got {number} and {wrap}")
     ns = np.asarray(ns, np.int64).reshape(-1)
+    if ns.size == 0:  # a block whose steps hold no message time (e.g. thinned motion)
+        return []
     mats = tuple(np.frombuffer(p, np.uint8).reshape(1, -1).copy() if isinstance(p, bytes)
                  else np.ascontiguousarray(p, dtype=np.uint8).reshape(ns.size, -1) for p in parts)
     cuts = np.array([0, len(mats)] if groups is None else groups, np.int64)
