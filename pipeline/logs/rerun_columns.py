@@ -82,7 +82,8 @@ def column(descriptor: rr.ComponentDescriptor, array: pa.Array,
         at = np.zeros(len(lengths) + 1, np.int32)
         np.cumsum(lengths, out=at[1:])
         offsets = _int32(at)
-    # Arrow offsets: ComponentColumn passes them on to pa.ListArray.from_arrays, which takes either
+    # Arrow offsets: ComponentColumn passes them on to pa.ListArray.from_arrays, which takes an
+    # Arrow array as it is
     return rr.ComponentColumn(descriptor, _Batch(descriptor, array), offsets=offsets)
 
 
