@@ -556,17 +556,20 @@ def _helper() -> int:
             replies.write(json.dumps(data) + "\n")
 
     def failed(exc: Exception, opened: bool) -> int:
-        """Report a store failure to the pipeline (which warns) and in ``tracking.json`` (if it is gone).
+        """Report a store failure in ``tracking.json``, then to the pipeline (which warns).
 
-        ``opened``: the MLflow run was opened, so its record is there but incomplete.
+        ``opened``: the MLflow run was opened, so its record is there but incomplete. The record
+        is written first: the pipeline adds to it once it has the reply, so it then reads the
+        failure and keeps it (written after the reply, a slow helper's failure could be lost
+        under the pipeline's own update of the record).
         """
         traceback.print_exc()
         text = f"{type(exc).__name__}: {exc}"
-        reply(error=text)
         old = _read_json(folder / RECORD)
         with contextlib.suppress(OSError):
             _write_json(folder / RECORD, {**(old if isinstance(old, dict) else {}),
                                           "status": "INCOMPLETE" if opened else "NOT RECORDED", "error": text})
+        reply(error=text)
         return 1
 
     line = sys.stdin.readline()
