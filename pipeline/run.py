@@ -124,9 +124,10 @@ def _check_objective(res: dict[str, Any]) -> None:
                     f"({failed} of {len(rows)} drives failed; see estimates/index.csv)")
 
 
-def output_error_text(exc: OSError) -> str:
-    """One line for an output that cannot be written: the file, the reason, what to do."""
-    where = exc.filename or "the run folder"
+def output_error_text(exc: OSError, folder: str | Path) -> str:
+    """One line for an output that cannot be written: the file (``folder``, the run or sweep
+    folder, when the error names none: a library's writer), the reason, what to do."""
+    where = exc.filename or folder
     return (f"cannot write {where}: {exc.strerror or exc} (errno {errno.errorcode.get(exc.errno or 0, exc.errno)}); "
             "free space or choose a writable folder (hydra.run.dir=... or hydra.sweep.dir=...)")
 
@@ -169,7 +170,7 @@ def _failed(exc: BaseException, record: RunRecord, multirun: bool, close: Callab
         raise SystemExit(143 if isinstance(exc, Terminated) else 130) from None
     disk = output_error(exc) or _disk_full(record.run_dir)
     if disk is not None:  # a full disk, a read-only folder: the user's to fix
-        exc = StageError(output_error_text(disk))
+        exc = StageError(output_error_text(disk, record.run_dir))
     record.finish("failed", exc)
     close()
     user_error = isinstance(exc, USER_ERRORS)
@@ -206,7 +207,7 @@ def main(cfg: DictConfig) -> float | None:
     except OSError as exc:
         if output_error(exc) is None:
             raise
-        print(f"error: {output_error_text(exc)}", file=sys.stderr)
+        print(f"error: {output_error_text(exc, run_dir)}", file=sys.stderr)
         if multirun:
             return None
         raise SystemExit(2) from None
@@ -317,7 +318,7 @@ class OutputsWritable(Callback):
             if exc.errno not in OUTPUT_ERRNOS:
                 raise
             release_stderr()
-            print(f"error: {output_error_text(exc)}", file=sys.stderr)
+            print(f"error: {output_error_text(exc, folder)}", file=sys.stderr)
             raise SystemExit(2) from None
 
 
