@@ -542,7 +542,7 @@ class RerunSink:
         self._last_step = int(b.steps[-1])
         now = time.perf_counter()
         if now - self._flushed >= FLUSH_EVERY_S:  # on disk at most about this far behind
-            rerun_live.flush(rec, FLUSH_TIMEOUT_S, meta.settings)
+            rerun_live.flush(rec, FLUSH_TIMEOUT_S, meta.settings, self.path)
             self._flushed = now
 
     def _path_rows(self, b: StepBlock) -> None:
@@ -648,7 +648,7 @@ class RerunSink:
                     static=True)
         finally:
             try:
-                rerun_live.flush(rec, FLUSH_TIMEOUT_S, meta.settings)
+                rerun_live.flush(rec, FLUSH_TIMEOUT_S, meta.settings, self.path)
             except BaseException:
                 _STUCK.append(rec)  # a writer that cannot write: disconnect() would wait for it forever
                 raise
