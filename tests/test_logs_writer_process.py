@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 from capture_sink import Capture
+from conftest import ROOT
 from test_logs_mcap import read_mcap, steps_of
 
 from mcan.drive import Drive
@@ -125,3 +126,31 @@ def test_a_sink_that_cannot_open_its_file_fails_the_run(tracker: Tracker, drive:
     assert not (tmp_path / "run.rrd").exists() or rrd_complete(tmp_path / "run.rrd")
     _run(tracker, drive, tmp_path / "next")  # the next run is written all the same
     np.testing.assert_array_equal(_whole(tmp_path / "next"), np.arange(N_STEPS + 1))
+
+
+def test_what_a_writer_process_says_goes_to_a_file_beside_the_run(tmp_path: Path) -> None:
+    """Standard error of a writer process (file descriptor 2, where Rerun's and the Foxglove
+    SDK's Rust code write) goes to ``<file>.log`` for the run, and stays there until the next run;
+    a run that said nothing leaves no file (run in a process of its own: it moves descriptor 2)."""
+    import subprocess
+    import sys
+
+    code = f"""
+import os, sys, warnings
+from pathlib import Path
+from pipeline.logs.writer_process import _Stderr
+err = _Stderr()
+err.to(Path({str(tmp_path / "a.rrd.log")!r}))
+os.write(2, b"from rust\\n")
+warnings.warn("from python")
+err.done()
+os.write(2, b"late\\n")
+err.to(Path({str(tmp_path / "b.rrd.log")!r}))
+err.done()
+os.write(2, b"lost\\n")
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    said = (tmp_path / "a.rrd.log").read_text()
+    assert "from rust" in said and "from python" in said and "late" in said and "lost" not in said
+    assert not (tmp_path / "b.rrd.log").exists()  # nothing said: no file
+    assert res.stderr == ""  # nothing reached the terminal

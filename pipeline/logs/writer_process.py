@@ -18,6 +18,12 @@ group): the run's own process decides, and finishes the files through it (status
 ``interrupted``). When the run's process dies without a word (``kill -9``), the writer sees the
 end of its pipe and exits without finishing the files, which then hold every block written
 before, as a killed run leaves them (``python -m pipeline.logs repair`` completes them).
+
+What the libraries of a writer process say on its standard error (Rerun's and the Foxglove SDK's
+own messages, Python's warnings) goes, run by run, to a file beside the run's file
+(``run.mcap.log``, ``run.rrd.log``; removed when empty), not to the terminal: a failing disk
+makes them write a line per message, and the run's own error already names the problem. What
+they say between two runs goes to the last run's file.
 """
 
 from __future__ import annotations
@@ -247,6 +253,8 @@ def _make(spec: SinkSpec) -> Sink:
 def _gone() -> None:
     """The parent is gone: exit at once, leaving the files as a killed run leaves them (a sink
     dropped on the way out would finish its file)."""
+    if _STDERR is not None:
+        _STDERR.done()
     os._exit(0)
 
 
@@ -280,9 +288,50 @@ def _finish(sinks: Sequence[Sink], result: TrackResult | None, error: BaseExcept
     return problems
 
 
+_STDERR: _Stderr | None = None  # this process's, once it serves
+
+
+class _Stderr:
+    """Standard error (file descriptor 2, where Rust code writes too) sent to a file per run.
+
+    It stays on the last run's file after the run (Rerun's writer threads may still speak when
+    they end); a file with nothing in it is removed when its run is finished."""
+
+    def __init__(self) -> None:
+        self.path: Path | None = None
+
+    def to(self, path: Path) -> None:
+        """Write standard error to ``path`` (truncated) from now on; where it cannot be opened,
+        standard error stays where it was."""
+        self.done()
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        except OSError:
+            return
+        sys.stderr.flush()
+        os.dup2(fd, 2)
+        os.close(fd)
+        self.path = path
+
+    def done(self) -> None:
+        """The run is finished: its file is removed when nothing was written to it (what is
+        said later is then lost)."""
+        if self.path is None:
+            return
+        sys.stderr.flush()
+        try:
+            if self.path.stat().st_size == 0:
+                self.path.unlink()
+        except OSError:  # gone already, or its folder: nothing to remove
+            pass
+        self.path = None
+
+
 def serve(conn: Connection) -> None:
     """Run the sinks of one run after another as the parent asks; exit at the end of the pipe."""
+    global _STDERR
     sinks: list[Sink] = []
+    stderr = _STDERR = _Stderr()
     while True:
         try:
             op, arg = conn.recv()
@@ -292,6 +341,7 @@ def serve(conn: Connection) -> None:
             if op == "start":
                 specs, meta, drive = arg
                 sinks = []
+                stderr.to(Path(specs[0][1] + ".log"))
                 try:
                     for spec in specs:
                         sink = _make(spec)
@@ -300,6 +350,7 @@ def serve(conn: Connection) -> None:
                 except BaseException as exc:
                     _finish(sinks, None, exc)
                     sinks = []
+                    stderr.done()
                     raise
                 _answer(conn)
             elif op == "steps":
@@ -309,6 +360,7 @@ def serve(conn: Connection) -> None:
             elif op == "finish":
                 result, error = arg
                 problems, sinks = _finish(sinks, result, _rebuilt(error)), []
+                stderr.done()
                 _answer(conn, [_sendable(p) for p in problems])
             else:
                 raise ValueError(f"logs: unknown writer call {op!r}")
