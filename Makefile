@@ -22,8 +22,8 @@ install: $(STAMP)  ## create .venv and install the project with its pinned depen
 run: $(STAMP)  ## main job on the embedded offline default (extra Hydra overrides: ARGS='...')
 	$(PY) -m pipeline $(ARGS)
 
-test: $(STAMP)  ## the test suite without the slow tests
-	$(PY) -m pytest -m "not slow" -q $(ARGS)
+test: $(STAMP)  ## the test suite without the slow tests, two at a time (pytest-xdist)
+	$(PY) -m pytest -m "not slow" -q -n 2 $(ARGS)
 
 test-all: $(STAMP)  ## every test, slow ones included
 	$(PY) -m pytest -q $(ARGS)
