@@ -11,8 +11,8 @@ flush would then wait for it until its timeout; the flush is waited for in slice
 that does not finish while the file's disk has no room left raises ``ENOSPC`` naming the file.
 
 A viewer that goes away during the run does not stop it: the file sink is flushed all the same
-(Rerun flushes each sink in turn), the lost viewer is reported once per recording, and the run
-goes on writing its file. That the viewer answers at all is checked before any stage runs
+(Rerun flushes each sink in turn), the lost viewer is reported once per recording (a warning
+of the writer process: in ``run.rrd.log`` beside the file), and the run goes on writing its file. That the viewer answers at all is checked before any stage runs
 (:func:`pipeline.logs.settings.check_live_viewer`).
 """
 
