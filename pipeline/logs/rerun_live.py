@@ -12,7 +12,8 @@ that does not finish while the file's disk has no room left raises ``ENOSPC`` na
 
 A viewer that goes away during the run does not stop it: the file sink is flushed all the same
 (Rerun flushes each sink in turn), the lost viewer is reported once per recording (a warning
-of the writer process: in ``run.rrd.log`` beside the file), and the run goes on writing its file. That the viewer answers at all is checked before any stage runs
+of the writer process: in ``run.rrd.log`` beside the file), and the run goes on writing its
+file. That the viewer answers at all is checked before any stage runs
 (:func:`pipeline.logs.settings.check_live_viewer`).
 """
 
@@ -64,13 +65,14 @@ def flush(rec: rr.RecordingStream, timeout_sec: float, settings: LogSettings, pa
             rec.flush(timeout_sec=max(0.0, min(FLUSH_SLICE_S, left)))
             return
         except RuntimeError as exc:
+            if left > FLUSH_SLICE_S and "timed out" in str(exc).lower():  # a slice: a slow sink waits on
+                if path is not None and shutil.disk_usage(path.parent).free < FULL_DISK_BYTES:
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path)) from exc
+                continue
             if settings.live and "gRPC" in str(exc):
                 _report_lost(rec, settings, exc)
                 return
-            if left <= FLUSH_SLICE_S or "timed out" not in str(exc).lower():
-                raise
-            if path is not None and shutil.disk_usage(path.parent).free < FULL_DISK_BYTES:
-                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path)) from exc
+            raise
 
 
 def _report_lost(rec: rr.RecordingStream, settings: LogSettings, exc: RuntimeError) -> None:
