@@ -349,6 +349,7 @@ def test_a_full_disk_is_one_line_exit_2_and_the_record_says_failed(tmp_path: Pat
         assert len(lines) == 2, res.stderr[-3000:]
         assert lines[0].startswith(f"error: cannot write {run_dir}") and "No space left on device" in lines[0]
         assert lines[1] == f"run folder: {run_dir} (status.json: failed)"
+        assert "Traceback" not in res.stderr
         st = status_of(run_dir)  # rewritten in the room the old record had
         assert st["status"] == "failed" and st["ended"] and "No space left" in st["error"]["message"]
 

@@ -253,8 +253,7 @@ def _make(spec: SinkSpec) -> Sink:
 def _gone() -> None:
     """The parent is gone: exit at once, leaving the files as a killed run leaves them (a sink
     dropped on the way out would finish its file)."""
-    if _STDERR is not None:
-        _STDERR.done()
+    _STDERR.done()
     os._exit(0)
 
 
@@ -286,9 +285,6 @@ def _finish(sinks: Sequence[Sink], result: TrackResult | None, error: BaseExcept
         except Exception as exc:  # each sink is finished; the caller gets every problem
             problems.append(exc)
     return problems
-
-
-_STDERR: _Stderr | None = None  # this process's, once it serves
 
 
 class _Stderr:
@@ -327,11 +323,13 @@ class _Stderr:
         self.path = None
 
 
+_STDERR = _Stderr()  # this process's standard error, while it serves
+
+
 def serve(conn: Connection) -> None:
     """Run the sinks of one run after another as the parent asks; exit at the end of the pipe."""
-    global _STDERR
     sinks: list[Sink] = []
-    stderr = _STDERR = _Stderr()
+    stderr = _STDERR
     while True:
         try:
             op, arg = conn.recv()
