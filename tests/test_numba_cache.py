@@ -21,15 +21,20 @@ res = tr.run(np.full(5, 0.8), np.zeros(5))
 print(os.environ["NUMBA_CACHE_DIR"], repr(float(res.x[-1])))
 """
 
-# a changed decoding in network.py: the decoded position scaled by 1.5 (cancels nowhere)
+# a changed decoding in network.py: the decoded position moved by a small periodic amount (it cancels
+# nowhere, and the decoding stays a smooth one-to-one map of the circle, so the networks still
+# measure and pass the tracker's envelope)
 EDIT = """
 
-_unscaled_decode = _decode_axis_window
+
+_undistorted_decode = _decode_axis_window
 
 
 @numba.njit(cache=True)
 def _decode_axis_window(x, bbox, axis):  # type: ignore[no-redef]
-    return 1.5 * _unscaled_decode(x, bbox, axis)
+    n = x.shape[axis]
+    p = _undistorted_decode(x, bbox, axis)
+    return (p + 0.05 * math.sin(2.0 * math.pi * p / n)) % n
 """
 
 
@@ -38,9 +43,11 @@ def _copy_package(tmp: Path) -> Path:
     return tmp / "mcan"
 
 
-def _run(tmp: Path, code: str) -> list[str]:
+def _run(tmp: Path, code: str, cache_dir: Path | None = None) -> list[str]:
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     env["PYTHONPATH"] = str(tmp)
+    if cache_dir is not None:  # a base of the user's: nothing cached there yet compiles everything afresh
+        env["NUMBA_CACHE_DIR"] = str(cache_dir)
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     return out.stdout.split()
@@ -74,5 +81,7 @@ def test_an_edit_of_a_called_module_is_compiled_afresh(tmp_path: Path) -> None:
         fh.write(EDIT)
     cache2, x2 = _run(tmp_path, TRACK)
     assert cache2 != cache1
+    _, fresh = _run(tmp_path, TRACK, cache_dir=tmp_path / "fresh")  # every function compiled from the edited sources
+    assert abs(float(fresh) - float(x1)) > 1e-3  # the edit moves the estimate
     # the new decoding ran everywhere (a stale cached loop beside the new decoding gave -5.13 for 5.13)
-    assert float(x2) == pytest.approx(1.5 * float(x1), rel=1e-9)
+    assert float(x2) == float(fresh)
