@@ -130,6 +130,11 @@ def test_a_worker_error_on_the_command_line_is_one_line_and_exit_2(tmp_path: Pat
     assert len(lines) == 2 and lines[1].startswith("run folder: "), lines
 
 
+#: Length of the drives the Ctrl-C test stops half-way (km): a worker takes about 2.5 CPU s to start
+#: and 3.5 ms per km to simulate (600 km drives ended before the test saw them busy).
+LONG_KM = 2000
+
+
 @pytest.mark.slow
 def test_ctrl_c_while_workers_make_the_drives_leaves_no_drive_file(tmp_path: Path) -> None:
     """SIGINT while two workers are in the middle of two long drives: exit 130, on record, no
@@ -138,7 +143,7 @@ def test_ctrl_c_while_workers_make_the_drives_leaves_no_drive_file(tmp_path: Pat
     run_dir, tmp = tmp_path / "run", tmp_path / "tmp"
     tmp.mkdir()
     proc = subprocess.Popen([sys.executable, "-m", "pipeline", "stages=[generate]", "compute.n_jobs=2",
-                             "data.n_drives=2", "data.length_km=600", "data.plot_map=false", "progress=false",
+                             "data.n_drives=2", f"data.length_km={LONG_KM}", "data.plot_map=false", "progress=false",
                              "tracking=off", f"hydra.run.dir={run_dir}"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env={**os.environ, "TMPDIR": str(tmp)})
     try:
@@ -146,8 +151,8 @@ def test_ctrl_c_while_workers_make_the_drives_leaves_no_drive_file(tmp_path: Pat
         deadline = time.monotonic() + 300
         busy: list[psutil.Process] = []
         while time.monotonic() < deadline and proc.poll() is None and len(busy) < 2:
-            # past its start-up (imports, about 2.5 CPU s) and short of its drive's end (600 km, about
-            # 8 CPU s): the worker is simulating a drive
+            # past its start-up (imports, about 2.5 CPU s) and short of its drive's end (LONG_KM, about
+            # 9 CPU s): the worker is simulating a drive
             busy = [w for w in _loky_workers(me) if _cpu_s(w) > 5.0]
             time.sleep(0.2)
         assert len(busy) == 2 and proc.poll() is None, "the workers did not start on the drives"
@@ -164,7 +169,7 @@ def test_ctrl_c_while_workers_make_the_drives_leaves_no_drive_file(tmp_path: Pat
     drives = [p for p in written if p.parent.name == "drives" and p.suffix == ".parquet"]
     assert written == drives, f"files other than whole drives after the stop: {written}"
     for path in drives:  # a drive finished before the stop: whole
-        assert read_drive(path).distance >= 600_000, path
+        assert read_drive(path).distance >= LONG_KM * 1000, path
     assert not list(tmp.glob("mcan-shared-*")), "the network's temporary copy is left behind"
     _, alive = psutil.wait_procs(busy, timeout=30)
     assert not alive, "workers still running after the run stopped"
