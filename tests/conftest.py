@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import signal
+import subprocess
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -24,6 +26,18 @@ def pytest_configure(config: pytest.Config) -> None:
     """
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def release(proc: subprocess.Popen[Any]) -> None:
+    """Close a started process's pipes and reap it, once it has ended or been killed (by its PID).
+
+    For the ``finally`` of a test that reads the pipes with ``communicate()``: when an assertion
+    fails before that call, the pipes would stay open until garbage collection, whose
+    ``ResourceWarning`` pytest then reports as a failure of whichever test is running."""
+    for pipe in (proc.stdin, proc.stdout, proc.stderr):
+        if pipe is not None:
+            pipe.close()
+    proc.wait()
 
 
 @pytest.fixture(scope="session")

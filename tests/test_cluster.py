@@ -25,6 +25,7 @@ import pandas as pd
 import psutil
 import pytest
 import yaml
+from conftest import release
 from hydra import compose, initialize_config_dir
 from outcomes import TINY_BOUND, assert_the_ga_did_its_job, assert_tracked
 from test_generate_parallel import GEN, generated, unroutable
@@ -143,7 +144,7 @@ def test_sigterm_on_ray_finishes_the_files_exits_143_and_is_on_record(tmp_path: 
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.communicate()
+        release(proc)
     assert proc.returncode == 143 and "Traceback" not in err, err[-3000:]
     assert json.loads((run_dir / "status.json").read_text())["status"] == "interrupted"
     stops = []

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 import psutil
 import pytest
+from conftest import release
 from hydra import compose, initialize_config_dir
 
 from mcan.io import read_drive
@@ -162,7 +163,7 @@ def test_ctrl_c_while_workers_make_the_drives_leaves_no_drive_file(tmp_path: Pat
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.communicate()
+        release(proc)
     assert proc.returncode == 130 and "Traceback" not in err, err[-3000:]
     assert json.loads((run_dir / "status.json").read_text())["status"] == "interrupted"
     written = sorted(p for p in (run_dir / "data").rglob("*") if p.is_file()) if (run_dir / "data").exists() else []

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import psutil
 import pytest
+from conftest import release
 from test_logs_mcap import read_mcap, steps_of
 
 from mcan.drive import Drive
@@ -236,7 +237,7 @@ def _stop_a_run_with_two_workers(tmp: Path, sig: signal.Signals, to_group: bool)
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.communicate()
+        release(proc)
     return proc, err, run_dir
 
 

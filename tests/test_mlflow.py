@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from conftest import release
 from hydra import compose, initialize_config_dir
 
 from mcan.errors import ConfigError
@@ -277,7 +278,7 @@ def test_an_interrupted_run_is_killed_with_its_reason(tmp_path: Path) -> None:
     finally:
         if proc.poll() is None:  # it did not stop: no run left behind for the tests after this one
             proc.kill()
-            proc.communicate()
+        release(proc)
     assert proc.returncode == 130, err[-2000:]
     run = _wait_status(uri, "KILLED")
     assert run.info.status == "KILLED" and run.data.tags["status"] == "interrupted"

@@ -20,6 +20,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import yaml
+from conftest import release
 from hydra import compose, initialize_config_dir
 from outcomes import assert_the_ga_did_its_job
 
@@ -382,7 +383,7 @@ def _ctrl_c_once_a_job_is_done(args: list[str], sweep: Path) -> tuple[int, str]:
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
+        release(proc)
     return proc.returncode, err
 
 
