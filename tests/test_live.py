@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import release
 
 ROOT = Path(__file__).resolve().parents[1]
 N_ROWS = 181  # odometry samples: 180 steps
@@ -379,8 +380,7 @@ def live_tool(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], int, Any,
         yield proc, int(line.rsplit(":", 1)[1]), drive, err
     finally:
         _stop(proc, signal.SIGINT)
-        if proc.stdout:
-            proc.stdout.close()
+        release(proc)
 
 
 @pytest.mark.slow

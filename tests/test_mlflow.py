@@ -447,9 +447,7 @@ def stop(proc: subprocess.Popen[Any]) -> None:
         proc.wait(timeout=60)
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    if proc.stdout is not None:
-        proc.stdout.close()
+    release(proc)
 
 
 def rest(url: str, path: str, body: dict[str, Any] | None = None) -> Any:

@@ -83,5 +83,5 @@ def test_an_edit_of_a_called_module_is_compiled_afresh(tmp_path: Path) -> None:
     assert cache2 != cache1
     _, fresh = _run(tmp_path, TRACK, cache_dir=tmp_path / "fresh")  # every function compiled from the edited sources
     assert abs(float(fresh) - float(x1)) > 1e-3  # the edit moves the estimate
-    # the new decoding ran everywhere (a stale cached loop beside the new decoding gave -5.13 for 5.13)
+    # the new decoding ran everywhere (a cache not keyed by the sources gave the old 3.4224 for a fresh 3.3913)
     assert float(x2) == float(fresh)
