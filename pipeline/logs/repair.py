@@ -24,6 +24,7 @@ from __future__ import annotations
 import io
 import json
 import shutil
+import struct
 import subprocess
 import sys
 import tempfile
@@ -63,36 +64,59 @@ def mcap_complete(path: Path) -> bool:
     try:
         with path.open("rb") as f:
             return make_reader(f).get_summary() is not None
-    except (McapError, EOFError, ValueError, OSError, AssertionError):
+    except (McapError, EOFError, ValueError, OSError, AssertionError, struct.error):
         return False
+
+
+_MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, length of the record's content in bytes
+
+
+def _whole_records_end(data: bytes) -> int:
+    """Byte offset where the last record that ``data`` holds whole ends (0: no MCAP magic).
+
+    A cut file ends inside a record; walking the records' length fields finds where, so that
+    the reader is handed only whole records, whatever field the cut fell in.
+    """
+    if not data.startswith(_MAGIC):
+        return 0
+    end = pos = len(_MAGIC)
+    while pos + _RECORD_HEAD.size <= len(data):
+        _, length = _RECORD_HEAD.unpack_from(data, pos)
+        pos += _RECORD_HEAD.size + length
+        if pos > len(data):
+            break
+        end = pos
+    return end
 
 
 def _records(path: Path) -> tuple[list[object], str, int]:
     """The complete records of a (possibly truncated) MCAP file, its chunk compression and
-    the number of bytes that could not be read."""
+    the number of bytes after the last whole record (those a repair drops)."""
     data = path.read_bytes()
-    stream = io.BytesIO(data)
+    end = _whole_records_end(data)
     out: list[object] = []
     compression = ""
-    for chunk_like in _safe(StreamReader(stream, emit_chunks=True, validate_crcs=True)):
+    for chunk_like in _safe(StreamReader(io.BytesIO(data[:end]), emit_chunks=True, validate_crcs=True)):
         if isinstance(chunk_like, Chunk):
             compression = compression or chunk_like.compression
             try:
                 out.extend(breakup_chunk(chunk_like, validate_crc=True))
-            except (McapError, ValueError, EOFError) as exc:  # a damaged last chunk
+            except (McapError, ValueError, EOFError, IndexError, struct.error) as exc:  # a damaged chunk
                 del exc
                 break
         else:
             out.append(chunk_like)
-    return out, compression, len(data) - stream.tell()
+    return out, compression, len(data) - end
 
 
 def _safe(reader: StreamReader) -> list[object]:
+    """The records ``reader`` reads before the end of its data or the first damaged record."""
     records: list[object] = []
     try:
         for rec in reader.records:
             records.append(rec)
-    except (McapError, EOFError, ValueError, IndexError) as exc:  # the cut: a record read half-way
+    except (McapError, EOFError, ValueError, IndexError, struct.error) as exc:  # the end, or damage
         del exc
     return records
 
@@ -230,9 +254,19 @@ def rerun_cli() -> str:
 
 
 def rrd_complete(path: Path) -> bool:
-    """Whether ``rerun rrd verify`` accepts the file."""
+    """Whether ``rerun rrd verify`` accepts the file and it holds a recording (verify also passes
+    a file cut inside its first frame, as "0 files verified")."""
+    from rerun.chunk import RrdReader
+
     res = subprocess.run([rerun_cli(), "rrd", "verify", str(path)], capture_output=True, text=True, check=False)
-    return res.returncode == 0
+    if res.returncode != 0:
+        return False
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "RRD file has no footer": such a file is not complete
+        try:
+            return bool(RrdReader(str(path)).recordings())
+        except RuntimeError:  # rerun's reader: "file too small to be an RRD", a bad first frame
+            return False
 
 
 #: The Rerun sink logs each block's path segment under this entity last: the last one a file
@@ -250,7 +284,7 @@ def _rrd_contents(path: Path) -> tuple[str, str, int | None, int | None, str]:
         reader = RrdReader(str(path))
         entries = reader.recordings()
         if not entries:
-            raise RuntimeError(f"{path} holds no recording")
+            raise RuntimeError("the file holds no recording")
         entry = entries[0]
         last: int | None = None
         block_end: int | None = None
