@@ -399,15 +399,16 @@ def test_tracking_off_records_nothing(tmp_path: Path) -> None:
 # --- a real MLflow server -----------------------------------------------------------------------
 
 
-@pytest.fixture()
-def server(local_run: tuple[str, Path], tmp_path: Path) -> Iterator[str]:
-    """``mlflow server`` on 127.0.0.1 over a copy of the local run's store, with its own artifacts folder."""
+@pytest.fixture(scope="module")
+def server(local_run: tuple[str, Path], tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]]:
+    """``mlflow server`` on 127.0.0.1 over a copy of the local run's store, and its own artifacts folder."""
     import shutil
 
-    db = tmp_path / "served.db"
+    tmp = tmp_path_factory.mktemp("server")
+    db = tmp / "served.db"
     shutil.copy(local_run[0].removeprefix("sqlite:///"), db)
-    with serve(db, tmp_path) as (url, _):
-        yield url
+    with serve(db, tmp) as (url, _):
+        yield url, tmp / "served"
 
 
 @contextlib.contextmanager
@@ -457,17 +458,18 @@ def rest(url: str, path: str, body: dict[str, Any] | None = None) -> Any:
         return json.loads(r.read()) if "json" in r.headers.get("Content-Type", "") else r.read()
 
 
-def test_a_server_finds_the_runs_through_its_rest_api(server: str, local_run: tuple[str, Path],
+def test_a_server_finds_the_runs_through_its_rest_api(server: tuple[str, Path], local_run: tuple[str, Path],
                                                       tmp_path: Path) -> None:
+    url, artifacts = server
     # a new experiment, made by the server: its artifacts go through the server into its own folder
     pipeline(*TINY, "logs=light", "tracking.log_files=true", "seed=3", "tracking.experiment=served",
-             f"tracking.uri={server}", f"hydra.run.dir={tmp_path / 'run'}")
+             f"tracking.uri={url}", f"hydra.run.dir={tmp_path / 'run'}")
     exps = {e["name"]: e["experiment_id"]
-            for e in rest(server, "/api/2.0/mlflow/experiments/search", {"max_results": 100})["experiments"]}
+            for e in rest(url, "/api/2.0/mlflow/experiments/search", {"max_results": 100})["experiments"]}
     deadline = time.monotonic() + 120
     while True:  # the end of the run may have left the record to complete in the background
-        found = rest(server, "/api/2.0/mlflow/runs/search", {"experiment_ids": [exps["mcan"], exps["served"]],
-                                                            "filter": "tags.status = 'ok'", "max_results": 10})["runs"]
+        found = rest(url, "/api/2.0/mlflow/runs/search", {"experiment_ids": [exps["mcan"], exps["served"]],
+                                                         "filter": "tags.status = 'ok'", "max_results": 10})["runs"]
         if (len(found) == 2 and all(r["info"]["status"] == "FINISHED" for r in found)) or time.monotonic() > deadline:
             break
         time.sleep(0.3)
@@ -476,13 +478,59 @@ def test_a_server_finds_the_runs_through_its_rest_api(server: str, local_run: tu
     served = by_seed["3"]
     assert served["info"]["status"] == "FINISHED"
     assert any(m["key"] == MULTI for m in served["data"]["metrics"])
-    listing = rest(server, f"/api/2.0/mlflow/artifacts/list?run_id={served['info']['run_id']}")
+    listing = rest(url, f"/api/2.0/mlflow/artifacts/list?run_id={served['info']['run_id']}")
     names = {f["path"] for f in listing["files"]}
     assert {"report.md", "metrics.csv", "logs", "logs.txt"} <= names  # the run logs themselves with log_files
-    assert any(p.name.endswith(".mcap") for p in (tmp_path / "served").rglob("*"))  # uploaded through the server
+    assert any(p.name.endswith(".mcap") for p in artifacts.rglob("*"))  # uploaded through the server
     offline = by_seed["0"]["info"]["run_id"]
-    report = rest(server, f"/get-artifact?path=report.md&run_uuid={offline}")
+    report = rest(url, f"/get-artifact?path=report.md&run_uuid={offline}")
     assert report == (local_run[1] / "report.md").read_bytes()
+
+
+def test_a_run_log_still_written_while_it_is_uploaded_spoils_no_upload(server: tuple[str, Path],
+                                                                        tmp_path: Path) -> None:
+    """The pipeline writes its last lines to run.log while the record closes; a file sent as it grows
+    carries more bytes than its Content-Length, which spoils the connection's next request."""
+    import threading
+
+    from pipeline.records.mlflow_store import _Recording
+
+    url, _ = server
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / "config.yaml").write_text("seed: 0\n")
+    (run / ".hydra" / "overrides.yaml").write_text("- seed=0\n")
+    log = run / "run.log"
+    log.write_text("a line of the run's log\n" * 200_000)  # 4.8 MB: sent over many writes
+    rec = _Recording({"kind": "run", "uri": url, "experiment": "growing", "artifact_root": None, "dir": str(run),
+                      "log_files": False, "run_name": "growing", "parent_run_id": None, "tags": {}, "params": {}})
+    writing = threading.Event()
+    stop = threading.Event()
+
+    def append() -> None:
+        with log.open("a") as f:
+            for i in range(100_000):  # at most 10 MB, then it stops by itself
+                f.write(f"a later line {i:06d} {'.' * 80}\n")
+                f.flush()
+                writing.set()
+                if stop.wait(0.0002):
+                    return
+
+    writer = threading.Thread(target=append)
+    writer.start()
+    try:
+        assert writing.wait(10)
+        rec.close({"status": "ok"})  # raised HTTPError 400 "Invalid HTTP request received" on hydra/overrides.yaml
+    finally:
+        stop.set()
+        writer.join()
+    listing = rest(url, f"/api/2.0/mlflow/artifacts/list?run_id={rec.run_id}")
+    assert {"config.yaml", "run.log", "hydra", "logs.txt"} <= {f["path"] for f in listing["files"]}
+    sent = rest(url, f"/get-artifact?path=run.log&run_uuid={rec.run_id}")
+    assert isinstance(sent, bytes) and len(sent) >= 4_800_000 and log.read_bytes().startswith(sent)  # as it was then
+    assert rest(url, f"/get-artifact?path=hydra/overrides.yaml&run_uuid={rec.run_id}") == b"- seed=0\n"
+    info = rest(url, f"/api/2.0/mlflow/runs/get?run_id={rec.run_id}")["run"]["info"]
+    assert info["status"] == "FINISHED"
 
 
 @pytest.mark.slow  # a second server start (about a minute here)

@@ -45,9 +45,11 @@ import math
 import os
 import select
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import traceback
 from collections.abc import Iterator
@@ -409,8 +411,9 @@ class _Recording:
             tags["error"] = end["error"][:8000]
             tags["mlflow.note.content"] = f"{status}: {end['error']}"[:8000]
         self._log_batch(metrics=metrics, tags=tags)
-        for path, folder in run_artifacts(self.folder, kind, bool(self.msg.get("log_files"))):
-            self.client.log_artifact(self.run_id, str(path), folder)
+        with tempfile.TemporaryDirectory(prefix="mcan-record-") as tmp:
+            for path, folder in run_artifacts(self.folder, kind, bool(self.msg.get("log_files"))):
+                self.client.log_artifact(self.run_id, str(_as_now(path, Path(tmp), folder)), folder)
         if kind != "sweep":
             self.client.log_text(self.run_id, "\n".join(log_paths(self.folder)) + "\n", "logs.txt")
             page = report_html(self.folder)
@@ -422,6 +425,23 @@ class _Recording:
         old = _read_json(self.folder / RECORD)  # keep what the pipeline added meanwhile
         _write_json(self.folder / RECORD, {**(old if isinstance(old, dict) else {}), **self.record,
                                            "status": MLFLOW_STATUS.get(status, "KILLED")})
+
+
+def _as_now(path: Path, into: Path, folder: str | None) -> Path:
+    """The file to upload for ``path``: a copy of it as it is now, in ``into``, but for the run's
+    ``.mcap``/``.rrd`` logs (finished before the run ends, and large).
+
+    A file that grows while it is sent (``run.log``: the pipeline writes its last lines while the
+    record closes) is sent with more bytes than its ``Content-Length`` says; a server then takes
+    the excess for the start of the connection's next request and rejects that one ("400 ...
+    Invalid HTTP request received").
+    """
+    if path.suffix in (".mcap", ".rrd"):
+        return path
+    copy = into / (folder or "") / path.name
+    copy.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(path, copy)
+    return copy
 
 
 @contextlib.contextmanager
