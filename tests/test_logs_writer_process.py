@@ -71,6 +71,18 @@ def test_runs_are_written_by_a_kept_process(tracker: Tracker, drive: Drive, tmp_
     assert len(_idle_pids()) == 2 and pids[0] not in _idle_pids() and pids[1] in _idle_pids()
 
 
+def test_the_writers_run_below_the_tracker(tracker: Tracker, drive: Drive, tmp_path: Path) -> None:
+    """The tracker comes first where the run's processes want more cores than there are."""
+    import psutil
+
+    _run(tracker, drive, tmp_path / "a")
+    np.testing.assert_array_equal(_whole(tmp_path / "a"), np.arange(N_STEPS + 1))
+    pids = _idle_pids()
+    assert len(pids) == 2
+    want = min(19, os.nice(0) + wp.WRITER_NICE)  # 19: the lowest priority there is
+    assert [psutil.Process(p).nice() for p in pids] == [want, want] and want > os.nice(0)
+
+
 def test_the_writer_ignores_ctrl_c(tracker: Tracker, drive: Drive, tmp_path: Path) -> None:
     """Ctrl-C reaches the whole process group; the run's own process decides (here: the run goes on)."""
     _run(tracker, drive, tmp_path / "a")

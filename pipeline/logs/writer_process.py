@@ -10,6 +10,11 @@ sink the driver sees, and hands each call (``on_start``, ``on_steps``, ``on_fini
 process at once and waits for all their answers, in the driver's writer thread, which waits
 without holding the GIL.
 
+A writer process runs :data:`WRITER_NICE` steps below its parent's priority: the tracker comes
+first, and a block waits for the writer rather than the tracker for the block (while the
+writers of a run and its tracker want more cores than there are, that takes 5-10 % off the
+median wall time of a logged run in ``bench/bench_logging.py`` on a 2-core machine).
+
 A writer process (``python -m pipeline.logs.writer_process``) serves one run at a time and is
 kept for the next run of the same process (starting one costs its imports, about a second), so
 a worker that tracks many drives starts one per file. It ends when its parent does: it exits at the end
@@ -52,6 +57,8 @@ __all__ = ["ProcessSinks", "SinkSpec", "idle_pids", "serve"]
 SinkSpec = tuple[str, str, dict[str, Any]]
 #: How long a writer process that is let go may take to exit before it is killed (s).
 EXIT_TIMEOUT_S = 10.0
+#: How far below its parent's priority (``os.nice``) a writer process runs.
+WRITER_NICE = 10
 
 
 class _Writer:
@@ -372,6 +379,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):  # the run's own process stops the run and finishes the files
         signal.signal(sig, signal.SIG_IGN)
     conn = Connection(int(args[0]))
+    os.nice(WRITER_NICE)  # the tracker first: the files are written behind it
     try:
         serve(conn)
     finally:
