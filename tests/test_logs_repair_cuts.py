@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import struct
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -46,11 +47,11 @@ def _messages(path: Path) -> list[tuple[str, int, bytes]]:
         return [(ch.topic, m.log_time, bytes(m.data)) for _, ch, m in reader.iter_messages(log_time_order=False)]
 
 
-def _track(out: Path, n: int, settings: LogSettings, **kw: object) -> None:
+def _track(out: Path, n: int, settings: LogSettings, **kw: Any) -> None:
     rng = np.random.default_rng(11)
     d = Drive.from_velocities(np.abs(rng.normal(1.5, 0.5, n)), rng.normal(0.0, 0.05, n), dt=0.1, name="cut/0")
     tr = Tracker(TrackerConfig.multiscale(size=32), x0=d.x[0], y0=d.y[0], heading0=d.heading[0])
-    track_with_logs(tr, d, out, settings, run_meta={"model": "multi"}, **kw)  # type: ignore[arg-type]
+    track_with_logs(tr, d, out, settings, run_meta={"model": "multi"}, **kw)
 
 
 @pytest.fixture(scope="module")

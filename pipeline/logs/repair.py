@@ -37,7 +37,7 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from pipeline.errors import StageError
 from pipeline.records.files import write_text_atomic
@@ -68,7 +68,6 @@ def mcap_complete(path: Path) -> bool:
         return False
 
 
-_MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length of the record's content in bytes
 
 
@@ -78,9 +77,9 @@ def _whole_records_end(data: bytes) -> int:
     A cut file ends inside a record; walking the records' length fields finds where, so that
     the reader is handed only whole records, whatever field the cut fell in.
     """
-    if not data.startswith(_MAGIC):
+    if not data.startswith(MCAP0_MAGIC):
         return 0
-    end = pos = len(_MAGIC)
+    end = pos = len(MCAP0_MAGIC)
     while pos + _RECORD_HEAD.size <= len(data):
         _, length = _RECORD_HEAD.unpack_from(data, pos)
         pos += _RECORD_HEAD.size + length

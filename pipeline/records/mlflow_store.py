@@ -84,6 +84,7 @@ RUN_FILES = ("config.yaml", "status.json", "timings.json", "report.md", "metrics
 RUN_GLOBS = ("figures/*.png", "tune/*.png", "data/*/map.png", ".hydra/*.yaml")
 SWEEP_FILES = ("summary.csv", "multirun.yaml", "optimization_results.yaml")
 LOG_GLOBS = ("logs/**/*.mcap", "logs/**/*.rrd")
+LOG_SUFFIXES = tuple(Path(g).suffix for g in LOG_GLOBS)  # the run logs: uploaded as they are
 LOCAL_UI = "http://127.0.0.1:5000"  # where `make ui` serves a local store
 #: Tag of a new experiment: a model-training one (``mlflow.experimentKind``, which MLflow 3 UIs read;
 #: 3.16's UI picks its view by the URL below instead, see docs/tracking.md).
@@ -436,7 +437,7 @@ def _as_now(path: Path, into: Path, folder: str | None) -> Path:
     the excess for the start of the connection's next request and rejects that one ("400 ...
     Invalid HTTP request received").
     """
-    if path.suffix in (".mcap", ".rrd"):
+    if path.suffix in LOG_SUFFIXES:
         return path
     copy = into / (folder or "") / path.name
     copy.parent.mkdir(parents=True, exist_ok=True)
