@@ -166,3 +166,30 @@ os.write(2, b"lost\\n")
     assert "from rust" in said and "from python" in said and "late" in said and "lost" not in said
     assert not (tmp_path / "b.rrd.log").exists()  # nothing said: no file
     assert res.stderr == ""  # nothing reached the terminal
+
+
+def test_the_last_block_and_the_finish_go_in_one_call() -> None:
+    """A writer writes the run's last block and finishes its file in one call (``on_last``); a
+    file whose last block fails is finished with that error, and both problems are returned."""
+
+    class Sink:
+        def __init__(self, fail: bool) -> None:
+            self.fail, self.calls = fail, []
+
+        def on_steps(self, block: Any) -> None:
+            self.calls.append(("steps", len(block)))
+            if self.fail:
+                raise OSError("disk full")
+
+        def on_finish(self, result: Any, error: BaseException | None = None) -> None:
+            self.calls.append(("finish", error))
+
+    block = type("Block", (), {"__len__": lambda self: 3})()  # three steps
+    good, bad = Sink(False), Sink(True)
+    problems = wp._last([good, bad], block, None, None)
+    assert good.calls == [("steps", 3), ("finish", None)]
+    assert bad.calls[0] == ("steps", 3) and isinstance(bad.calls[1][1], OSError)  # finished with the block's error
+    assert [type(p) for p in problems] == [OSError]
+    run_error = KeyboardInterrupt("stop")
+    assert wp._last([bad], block, None, run_error) and bad.calls[-1] == ("finish", run_error)  # the run's error first
+    assert wp._last([good], None, None, None) == [] and good.calls[-1] == ("finish", None)  # no last block

@@ -546,6 +546,10 @@ def _finish_side_by_side(sinks: Sequence[Sink], block: StepBlock | None, result:
     problems: list[BaseException] = []
 
     def finish(sink: Sink) -> None:
+        last = getattr(sink, "on_last", None)
+        if last is not None:  # the block and the finish in one call (ProcessSinks: one message per writer)
+            problems.extend(last(block, result, error))
+            return
         own = error
         try:
             if block is not None and len(block):

@@ -240,6 +240,11 @@ class Sink(Protocol):
     and an exception there ends the run at that snapshot's step. The tracker may already be
     past ``snap.step`` (snapshots are recorded inside its loop). The file sinks have none, so
     nothing waits for them to start.
+
+    A sink may also define ``on_last(block, result, error) -> list[BaseException]``: the run's
+    last block (``None`` or empty: none) and its finish in one call, returning what went wrong
+    instead of raising (:meth:`pipeline.logs.writer_process.ProcessSinks.on_last`: one message
+    per writer process); without it the driver calls ``on_steps`` and ``on_finish``.
     """
 
     def on_start(self, meta: RunMeta, drive: Drive) -> None:

@@ -43,6 +43,7 @@ import sys
 import threading
 from collections.abc import Sequence
 from multiprocessing.connection import Connection
+from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
 from typing import Any
 
@@ -80,8 +81,13 @@ class _Writer:
 
     def send(self, op: str, arg: Any) -> None:
         """Send ``(op, arg)``; :meth:`answer` waits for what it gives."""
+        self.send_pickled(op, ForkingPickler.dumps((op, arg)))
+
+    def send_pickled(self, op: str, message: bytes | memoryview) -> None:
+        """Send a call ``op`` already pickled (``ForkingPickler.dumps((op, arg))``: what
+        :meth:`Connection.recv` unpickles), so that one block pickled once goes to every writer."""
         try:
-            self.conn.send((op, arg))
+            self.conn.send_bytes(message)
         except OSError as exc:
             raise self._ended(op, exc) from exc
 
@@ -181,9 +187,12 @@ class ProcessSinks:
         of those that answered, and ``(writer, error)`` of those that raised."""
         sent = []
         failed: list[tuple[_Writer, BaseException]] = []
+        pickled: dict[int, bytes | memoryview] = {}  # the same argument is pickled once for all writers
         for w, arg in zip(writers, args, strict=True):
             try:
-                w.send(op, arg)
+                if id(arg) not in pickled:
+                    pickled[id(arg)] = ForkingPickler.dumps((op, arg))
+                w.send_pickled(op, pickled[id(arg)])
                 sent.append(w)
             except RuntimeError as exc:
                 failed.append((w, exc))
@@ -224,21 +233,32 @@ class ProcessSinks:
                 raise failed[0][1]
 
     def on_finish(self, result: TrackResult | None, error: BaseException | None = None) -> None:
+        problems = self._end("finish", (result, _portable(error)))
+        if problems:
+            raise problems[0]
+
+    def on_last(self, block: StepBlock | None, result: TrackResult | None,
+                error: BaseException | None = None) -> list[BaseException]:
+        """Write the run's last ``block`` (``None``: none) and finish the files, in one call to
+        each writer (so that a writer that has written the block goes on to its finish without
+        waiting for the others); a file whose block fails is finished with that error. Returns
+        what went wrong (the writers' errors first), raising nothing."""
+        return self._end("last", (block, result, _portable(error)))
+
+    def _end(self, op: str, arg: Any) -> list[BaseException]:
+        """Send the run's last call ``op`` to every writer, let each go (back to the idle ones, or
+        closed when it failed), and return the errors: the writers' own, then what their sinks raised."""
         writers, self._writers = self._writers, []
         if not writers:
-            return
-        problems, failed = self._all(writers, "finish", [(result, _portable(error))] * len(writers))
+            return []
+        problems, failed = self._all(writers, op, [arg] * len(writers))
         bad = {id(w) for w, _ in failed}
         for w in writers:
             if id(w) in bad:
                 w.close()
             else:
                 _release(w)
-        if failed:
-            raise failed[0][1]
-        for found in problems:
-            if found:
-                raise found[0]
+        return [exc for _, exc in failed] + [p for found in problems for p in found]
 
 
 # --------------------------------------------------------------------------------------------
@@ -285,10 +305,25 @@ def _answer(conn: Connection, value: Any = None, error: BaseException | None = N
 
 def _finish(sinks: Sequence[Sink], result: TrackResult | None, error: BaseException | None) -> list[BaseException]:
     """Finish every sink with the run's ``result`` and ``error``; what they raised."""
+    return _last(sinks, None, result, error)
+
+
+def _last(sinks: Sequence[Sink], block: StepBlock | None, result: TrackResult | None,
+          error: BaseException | None) -> list[BaseException]:
+    """Write the last ``block`` (if any) with every sink and finish it with the run's ``result``
+    and ``error`` (or the block's error, when writing it failed and the run had none); what
+    they raised."""
     problems: list[BaseException] = []
     for sink in sinks:
+        own = error
         try:
-            sink.on_finish(result, error)
+            if block is not None and len(block):
+                sink.on_steps(block)
+        except Exception as exc:  # the file is finished all the same; the caller gets the problem
+            problems.append(exc)
+            own = own if own is not None else exc
+        try:
+            sink.on_finish(result, own)
         except Exception as exc:  # each sink is finished; the caller gets every problem
             problems.append(exc)
     return problems
@@ -362,9 +397,9 @@ def serve(conn: Connection) -> None:
                 for sink in sinks:
                     sink.on_steps(arg)
                 _answer(conn)
-            elif op == "finish":
-                result, error = arg
-                problems, sinks = _finish(sinks, result, _rebuilt(error)), []
+            elif op in ("finish", "last"):
+                block, (result, error) = (arg[0], arg[1:]) if op == "last" else (None, arg)
+                problems, sinks = _last(sinks, block, result, _rebuilt(error)), []
                 stderr.done()
                 _answer(conn, [_sendable(p) for p in problems])
             else:
