@@ -175,6 +175,10 @@ def test_recording_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, fl
         wrapped += sum(1 for p, bufs in shown.items() if p > 0 for b in bufs if b)
         cleared += sum(1 for bufs in shown.values() for b in bufs if b is not None and not b)
     assert cleared > 0  # ... and a piece no longer there is cleared (not drawn from an older snapshot)
+    logged = [len(set(itertools.chain.from_iterable(
+        table(store, f"/activity/scale{k}/view/bump/{p}").column("step").to_pylist() for p in range(PIECES)
+        if f"/activity/scale{k}/view/bump/{p}" in ents))) for k in range(4)]
+    assert all(0 < n <= len(steps) for n in logged) and min(logged) < len(steps)  # a sheet that did not move: no row
     assert wrapped > 0  # some bump crossed its sheet's edge: drawn in pieces, inside the sheet
     ring = table(store, "/activity/ring")
     for row in range(len(steps)):  # the active run, at its first neuron, wrapping around the ring
@@ -263,10 +267,11 @@ def test_interrupted_recording_is_complete(
     with pytest.raises(exc, match="stop at step 60"):
         _run(tracker, drive, tmp_path, cap)
     _, store = store_of(tmp_path / "run.rrd")
-    t = table(store, "/activity/scale0/view/bump/0")
-    assert t.column("step").to_pylist() == list(range(0, 61, 10))
-    (got,) = sheets_shown(store, 0, [60], 32, np.float32)
-    np.testing.assert_array_equal(got, cap.maps[60][0].astype(np.float32))
+    steps = list(range(0, 61, 10))
+    assert table(store, "/activity/ring").column("step").to_pylist() == steps  # every snapshot up to the stop
+    for k in range(4):  # ... and every sheet as it was at each of them
+        for step, got in zip(steps, sheets_shown(store, k, steps, 32, np.float32), strict=True):
+            np.testing.assert_array_equal(got, cap.maps[step][k].astype(np.float32))
     assert table(store, "/series").column("step").to_pylist() == list(range(61))
     events = table(store, "/events").column("/events:TextLog:text").to_pylist()
     assert exc.__name__ in events[-1][0]

@@ -173,12 +173,27 @@ class SnapshotBatch:
     def by_sheet(self) -> tuple[NDArray[np.float32], Ints]:
         """:attr:`data` sheet by sheet (then snapshot by snapshot, row by row), and where each
         sheet's values start, ``(K + 1,)``."""
-        sizes = (self.rows * self.cols).T.ravel()  # windows sheet-major
-        starts = self.offsets[:-1].reshape(self.rows.shape).T.ravel()
-        ends = np.cumsum(sizes)
-        order = np.repeat(starts - (ends - sizes), sizes) + np.arange(int(ends[-1]) if ends.size else 0)
-        sheet_starts = np.concatenate(([0], ends.reshape(self.n_sheets, -1)[:, -1]))
-        return self.data[order], sheet_starts
+        sizes = self.rows * self.cols  # (S, K)
+        sheet_starts = np.zeros(self.n_sheets + 1, np.int64)
+        np.cumsum(sizes.sum(axis=0), out=sheet_starts[1:])
+        out = np.empty_like(self.data)
+        _sheet_major(self.data, self.offsets, sheet_starts, sizes.shape[0], out)
+        return out, sheet_starts
+
+
+@numba.njit(cache=True, nogil=True)
+def _sheet_major(data: NDArray[np.float32], offsets: Ints, sheet_starts: Ints, n_snaps: int,
+                 out: NDArray[np.float32]) -> None:
+    """Copy the windows of ``data`` (snapshot-major: window ``i * K + k`` at ``offsets[i * K + k]``)
+    sheet by sheet into ``out`` (sheet ``k``'s windows, snapshot by snapshot, from ``sheet_starts[k]``)."""
+    n_sheets = sheet_starts.size - 1
+    for k in range(n_sheets):
+        o = sheet_starts[k]
+        for i in range(n_snaps):
+            w = i * n_sheets + k
+            for j in range(offsets[w], offsets[w + 1]):
+                out[o] = data[j]
+                o += 1
 
 
 @numba.njit(cache=True, nogil=True)

@@ -31,10 +31,12 @@ built once per process (:func:`layout_file`).
 * ``/activity/scale<k>/view/bump/<p>`` - ``DepthImage`` of sheet ``k``: the bump's support box
   (zero outside it) cut on the torus into at most four pieces ``p`` that lie inside the
   ``N x N`` sheet (:func:`torus_pieces`), each placed by its ``Transform3D`` translation
-  (column, row); a piece has a row at each snapshot that has it and an empty row (cleared) at
-  the first snapshot after that does not. ``.../view/sheet``
-  outlines the sheet; ``.../view/colorbar`` the colour scale with its value range. Snapshots
-  only (``full``).
+  (column, row). A sheet's pieces get rows at the first snapshot and at each snapshot where
+  its window differs from the one before (its box or a value: only the moving sheet changes,
+  so most snapshots of the other sheets add nothing, and the viewer's latest-at query shows the
+  exact window of every snapshot); a piece has a row at each of those that has it and an empty
+  row (cleared) at the first of those that does not. ``.../view/sheet`` outlines the sheet;
+  ``.../view/colorbar`` the colour scale with its value range. Snapshots only (``full``).
 * ``/hd_ring/view/polar`` - the ring's polar curve, radius ``1 + 0.5 * a / max(a)`` at angle
   ``i * 360 / n`` degrees, where the ring is active (and one neuron either side; elsewhere it
   is the reference circle); ``/hd_ring/view/reference`` the unit circle and compass marks;
@@ -245,6 +247,26 @@ def _split_pieces(values: np.ndarray, rows: np.ndarray, cols: np.ndarray, h0: np
         o += rows[w] * nc
 
 
+@numba.njit(cache=True, nogil=True)
+def _differs(box: np.ndarray, values: np.ndarray, offsets: np.ndarray, prev_box: np.ndarray,
+             prev_values: np.ndarray, out: np.ndarray) -> None:
+    """``out[i]``: window ``i`` (``box[i]`` = row0, col0, rows, cols; ``values[offsets[i]:offsets[i + 1]]``)
+    differs from window ``i - 1`` (window 0: from ``prev_box``, ``prev_values``) in its box or a value."""
+    for i in range(box.shape[0]):
+        if i == 0:
+            pb, pv = prev_box, prev_values
+        else:
+            pb, pv = box[i - 1], values[offsets[i - 1] : offsets[i]]
+        same = pb[0] == box[i, 0] and pb[1] == box[i, 1] and pb[2] == box[i, 2] and pb[3] == box[i, 3]
+        if same:
+            o = offsets[i]
+            for j in range(offsets[i + 1] - o):
+                if values[o + j] != pv[j]:
+                    same = False
+                    break
+        out[i] = not same
+
+
 def _ring_windows(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per snapshot (row of ``rings``, shape ``(m, n)``), the first neuron of the ring's active
     run and the run's values as ``(m, 1, W)`` windows (``W`` = the longest run; a window wraps
@@ -450,7 +472,8 @@ class RerunSink:
         self._meta: RunMeta | None = None
         self._path: list[np.ndarray] = []
         self._geo_path: list[np.ndarray] = []
-        self._pieces_shown: dict[tuple[int, int], bool] = {}  # (sheet, piece): drawn at the last snapshot
+        self._pieces_shown: dict[tuple[int, int], bool] = {}  # (sheet, piece): drawn at the last row
+        self._windows_shown: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # sheet: its box and values drawn last
         self._to_lonlat: Any = None
         self._segments = 0
         self._chunks: list[Chunk] = []
@@ -594,13 +617,20 @@ class RerunSink:
         steps = t.steps
         idx = self._idx(steps)
         data, starts = t.by_sheet()
-        data = data.astype(self.dtype, copy=False)
         for k in range(t.n_sheets):
+            box = np.column_stack((t.row0[:, k], t.col0[:, k], t.rows[:, k], t.cols[:, k]))
             values = data[starts[k] : starts[k + 1]]  # sheet k's windows, snapshot by snapshot
-            pieces = torus_pieces(t.row0[:, k], t.col0[:, k], t.rows[:, k], t.cols[:, k], values, t.size)
+            new = self._new_windows(k, box, values)  # a sheet that did not move is drawn as before
+            if not new.any():
+                continue
+            if not new.all():
+                values = values[np.repeat(new, box[:, 2] * box[:, 3])]
+                box = box[new]
+            pieces = torus_pieces(*box.T, values.astype(self.dtype, copy=False), t.size)
+            at = steps[new]
             for p, piece in enumerate(pieces):
                 here = piece.here
-                # a row where the piece is, and where it was at the snapshot before (an empty row: cleared)
+                # a row where the piece is, and where it was at the row before (an empty row: cleared)
                 rows = here | np.concatenate(([self._pieces_shown.get((k, p), False)], here[:-1]))
                 self._pieces_shown[(k, p)] = bool(here[-1])
                 if not rows.any():
@@ -608,26 +638,46 @@ class RerunSink:
                 lengths = here[rows].astype(np.int64)  # 0: no piece here (cleared)
                 hw = np.column_stack((piece.height[here], piece.width[here]))
                 corners = np.column_stack((piece.col[here], piece.row[here], np.zeros(len(hw))))
-                self._put(f"/activity/scale{k}/view/bump/{p}", idx if rows.all() else self._idx(steps[rows]),
+                every = rows.size == steps.size and rows.all()  # a row at every snapshot of the block
+                self._put(f"/activity/scale{k}/view/bump/{p}", idx if every else self._idx(at[rows]),
                           rc.column(_D["buffer"], rc.packed_blobs(piece.values, hw[:, 0] * hw[:, 1]), lengths),
                           rc.column(_D["format"], rc.image_formats(hw, self.dtype), lengths),
                           rc.column(_D["translation"], rc.vectors(corners), lengths))
         rings = t.ring
+        m, n = rings.shape
         start, window = _ring_windows(rings)
-        self._put("/activity/ring", idx, rc.column(_D["buffer"], rc.blobs(list(window), np.float32)),
-                  rc.column(_D["format"], rc.image_formats([window.shape[1:]] * len(t), np.float32)),
-                  rc.column(_D["translation"], rc.vectors(np.column_stack((start, np.zeros((len(t), 2)))))))
-        n = rings.shape[1]
-        theta = np.arange(n) * (2.0 * math.pi / n)
-        peak = rings.max(axis=1, keepdims=True)
-        radius = 1.0 + 0.5 * rings / np.where(peak > 0, peak, 1.0)
+        width = window.shape[2]
+        self._put("/activity/ring", idx,
+                  rc.column(_D["buffer"], rc.packed_blobs(window.astype(np.float32, copy=False).reshape(-1),
+                                                          np.full(m, width, np.int64))),
+                  rc.column(_D["format"], rc.image_formats(np.broadcast_to([1, width], (m, 2)), np.float32)),
+                  rc.column(_D["translation"], rc.vectors(np.column_stack((start, np.zeros((m, 2)))))))
         drawn = rings > 0  # and one neuron either side: elsewhere the curve is the reference circle
         drawn |= np.roll(drawn, 1, axis=1) | np.roll(drawn, -1, axis=1)
-        pts = np.stack((radius * np.cos(theta), radius * np.sin(theta)), axis=-1)[drawn]
+        snap, neuron = np.nonzero(drawn)  # snapshot by snapshot, in neuron order
+        peak = rings.max(axis=1)
+        radius = 1.0 + 0.5 * rings[snap, neuron] / np.where(peak > 0, peak, 1.0)[snap]
+        theta = neuron * (2.0 * math.pi / n)
+        pts = np.column_stack((radius * np.cos(theta), radius * np.sin(theta)))
         self._put("/hd_ring/view/polar", idx, rc.column(_D["positions"], rc.vectors(pts), drawn.sum(axis=1)))
         h = t.est_heading
         self._put("/hd_ring/view/heading", idx,
                   rc.column(_D["vectors"], rc.vectors(1.45 * np.column_stack((np.cos(h), np.sin(h))))))
+
+    def _new_windows(self, k: int, box: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """Which of sheet ``k``'s windows (``(S, 4)`` boxes ``row0, col0, rows, cols``, their
+        ``values`` one after the other) differ from the one before (the first: from the one
+        drawn last). Only one sheet moves at a step, so most windows are the one before, which
+        the viewer shows until the next row (its latest-at query): those get no row."""
+        sizes = box[:, 2] * box[:, 3]
+        offsets = np.zeros(len(box) + 1, np.int64)
+        np.cumsum(sizes, out=offsets[1:])
+        prev_box, prev_values = self._windows_shown.get(k, (np.full(4, -1, np.int64), values[:0]))
+        new = np.empty(len(box), np.bool_)
+        _differs(np.ascontiguousarray(box, np.int64), values, offsets, prev_box, prev_values, new)
+        if len(box):
+            self._windows_shown[k] = (box[-1].astype(np.int64), values[offsets[-2] :].copy())
+        return new
 
     # ----------------------------------------------------------------------------------------
     def on_finish(self, result: TrackResult | None, error: BaseException | None = None) -> None:
