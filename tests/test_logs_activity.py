@@ -68,6 +68,25 @@ def test_select_concat_and_sheet_order(recorded: tuple) -> None:
         np.testing.assert_array_equal(data[starts[k] : starts[k + 1]], expect)
 
 
+def test_changed_windows_are_those_that_differ_from_the_snapshot_before(recorded: tuple) -> None:
+    rec, size = recorded
+    packed = SnapshotBatch.from_record(rec.activity, rec.result, 0, (0.0, 0.0), size)
+    assert packed is not None
+    snaps = packed.snapshots()
+    want = np.ones((len(snaps), packed.n_sheets), bool)
+    for i in range(1, len(snaps)):
+        for k in range(packed.n_sheets):
+            (r0, c0, a), (r1, c1, b) = snaps[i - 1].crops[k], snaps[i].crops[k]
+            want[i, k] = not ((r0, c0) == (r1, c1) and a.shape == b.shape and np.array_equal(a, b))
+    got = packed.changed(None)
+    np.testing.assert_array_equal(got, want)
+    assert got.sum() < got.size / 2 and got[:, 1:].any()  # most windows are the one before; some sheets move
+    head, tail = packed.select(packed.steps < 150), packed.select(packed.steps >= 150)  # a run in two blocks
+    assert head is not None and tail is not None
+    np.testing.assert_array_equal(np.vstack((head.changed(None), tail.changed(head.last()))), want)
+    assert tail.changed(None)[0].all()  # nothing before: every window is new
+
+
 def test_bump_larger_than_window_is_left_to_the_cut_one_by_one() -> None:
     tr = Tracker(TrackerConfig.multiscale(size=32))
     rec = tr.run_recorded(np.full(20, 1.0), np.zeros(20), every=5, window=3)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import json
 import math
@@ -103,8 +104,11 @@ def test_full_run_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, com
     snap_steps = sorted(cap.maps)
     assert snap_steps == [*range(0, N_STEPS, K), N_STEPS]
     ticks = [*range(0, N_STEPS, VIEW), N_STEPS]
-    for topic in ("/metrics", "/hd_ring", "/activity/peak", *[f"/activity/scale{k}" for k in range(4)]):
+    for topic in ("/metrics", "/hd_ring", "/activity/peak"):
         assert counts[topic] == len(ticks), topic
+    for k in range(4):  # a sheet's image where it changed since its image before (the first tick's: always)
+        assert 1 <= counts[f"/activity/scale{k}"] <= len(ticks)
+    assert min(counts[f"/activity/scale{k}"] for k in range(4)) < len(ticks)  # a sheet that did not move
     for topic in ("/tf", "/location/estimate", "/location/truth"):  # the motion: every step (dt = 0.1 s)
         assert counts[topic] == N_STEPS + 1, topic
     assert counts["/path/truth"] == 1 and counts["/path/estimate"] >= len(snap_steps)
@@ -145,16 +149,19 @@ def test_full_run_reads_back(tracker: Tracker, drive: Drive, tmp_path: Path, com
     assert any(np.any(a[3] != cap.maps[0][3]) for a in cap.maps.values())  # the coarse sheet moved
 
     # images: bright bump (peak = 255), north edge in row 0, scale logged beside
-    (t_img, img), (t_peak, peak) = msgs["/activity/scale1"][3], msgs["/activity/peak"][3]
+    (t_img, img), (t_peak, peak) = msgs["/activity/scale1"][0], msgs["/activity/peak"][0]
     assert t_img == t_peak and img.encoding == "mono8" and (img.width, img.height) == (32, 32)
     pix = np.frombuffer(img.data, np.uint8).reshape(32, 32)
-    step = ticks[3]
-    want = cap.maps[step][1][::-1]  # row 0 of the image = the sheet's last (northernmost) row
+    want = cap.maps[0][1][::-1]  # row 0 of the image = the sheet's last (northernmost) row
     np.testing.assert_array_equal(pix, np.rint(want.astype(np.float32) * np.float32(255.0 / peak["peak"][1])))
-    assert pix.max() == 255 and peak["step"] == step
-    for k in range(4):  # every image, those of bumps across an edge included
-        for (_, im), (_, pk), step in zip(msgs[f"/activity/scale{k}"], msgs["/activity/peak"], ticks, strict=True):
-            want = cap.maps[step][k][::-1].astype(np.float32) * np.float32(255.0 / pk["peak"][k])
+    assert pix.max() == 255 and peak["step"] == 0
+    peak_at = {t: pk for t, pk in msgs["/activity/peak"]}
+    for k in range(4):  # what a viewer shows at every tick (the image at or before it), bumps across an edge included
+        images = msgs[f"/activity/scale{k}"]
+        times = [t for t, _ in images]
+        for (t_tick, _), step in zip(msgs["/activity/peak"], ticks, strict=True):
+            t_img, im = images[bisect.bisect_right(times, t_tick) - 1]
+            want = cap.maps[step][k][::-1].astype(np.float32) * np.float32(255.0 / peak_at[t_img]["peak"][k])
             np.testing.assert_array_equal(np.frombuffer(im.data, np.uint8).reshape(32, 32), np.rint(want))
 
     # Foxglove conventions: frames, paths, map fixes, JSON schemas

@@ -159,15 +159,48 @@ class SnapshotBatch:
             out[full] = np.maximum.reduceat(self.data, self.offsets[:-1][full])
         return out.reshape(self.rows.shape)
 
-    def images(self, peaks: NDArray[np.float32]) -> NDArray[np.uint8]:
-        """Every window placed on its sheet as a mono8 image, ``round(255 * a / peak)`` with
-        ``peaks`` = :meth:`peaks` (0 where a sheet is silent), north up: image row ``size - 1 - r``
-        shows sheet row ``r``. ``(S * K, size, size)``, snapshot by snapshot, sheet by sheet."""
+    def images(self, peaks: NDArray[np.float32], which: NDArray[np.bool_] | None = None) -> NDArray[np.uint8]:
+        """Every window (or those where ``which``, ``(S, K)``, is true) placed on its sheet as a
+        mono8 image, ``round(255 * a / peak)`` with ``peaks`` = :meth:`peaks` (0 where a sheet is
+        silent), north up: image row ``size - 1 - r`` shows sheet row ``r``. ``(S * K, size, size)``
+        (or one per chosen window), snapshot by snapshot, sheet by sheet."""
         n = self.size
         scale = (255.0 / np.where(peaks > 0, peaks, 1.0).astype(np.float64)).astype(np.float32).ravel()
-        out = np.zeros((self.rows.size, n, n), np.uint8)
-        _paint(self.data, self.row0.ravel(), self.col0.ravel(), self.rows.ravel(), self.cols.ravel(), self.offsets,
-               scale, out)
+        at = np.arange(self.rows.size) if which is None else np.flatnonzero(which.ravel())
+        out = np.zeros((at.size, n, n), np.uint8)
+        _paint(self.data, self.row0.ravel()[at], self.col0.ravel()[at], self.rows.ravel()[at], self.cols.ravel()[at],
+               self.offsets[at], scale[at], out)
+        return out
+
+    def last(self) -> SnapshotBatch:
+        """The last snapshot, as a batch of one (what :meth:`changed` compares the next batch's first with)."""
+        keep = np.zeros(len(self), np.bool_)
+        keep[-1] = True
+        out = self.select(keep)
+        assert out is not None
+        return SnapshotBatch(out.steps, out.row0, out.col0, out.rows, out.cols, out.data.copy(), out.ring.copy(),
+                             out.est_x, out.est_y, out.est_heading, out.size)
+
+    def changed(self, before: SnapshotBatch | None) -> NDArray[np.bool_]:
+        """Per snapshot and sheet, ``(S, K)``: whether the sheet's window differs (in its box or a
+        value) from its window at the snapshot before, for the first snapshot the last one of
+        ``before`` (``None``: none before, every window of the first is new). Only the moving
+        sheet changes at a step, so most windows of the others are the one before."""
+        out = np.ones(self.rows.shape, np.bool_)
+        if len(self) == 0:
+            return out
+        prev = before if before is not None and len(before) else None
+        if prev is None:  # compared with nothing: the first snapshot's windows are all new
+            prev = self.select(np.arange(len(self)) == 0)
+            assert prev is not None
+        last = len(prev) - 1
+        boxes = np.stack((self.row0, self.col0, self.rows, self.cols), axis=-1).astype(np.int64)
+        pbox = np.stack((prev.row0[last], prev.col0[last], prev.rows[last], prev.cols[last]), axis=-1).astype(np.int64)
+        k = self.n_sheets
+        poff = prev.offsets[last * k : (last + 1) * k + 1]
+        _changed(boxes, self.data, self.offsets, pbox, prev.data, poff, out)
+        if before is None or len(before) == 0:
+            out[0] = True
         return out
 
     def by_sheet(self) -> tuple[NDArray[np.float32], Ints]:
@@ -179,6 +212,30 @@ class SnapshotBatch:
         out = np.empty_like(self.data)
         _sheet_major(self.data, self.offsets, sheet_starts, sizes.shape[0], out)
         return out, sheet_starts
+
+
+@numba.njit(cache=True, nogil=True)
+def _changed(boxes: Ints, data: NDArray[np.float32], offsets: Ints, prev_boxes: Ints, prev_data: NDArray[np.float32],
+             prev_offsets: Ints, out: NDArray[np.bool_]) -> None:
+    """``out[i, k]``: window ``(i, k)`` (``boxes[i, k]`` = row0, col0, rows, cols; values at
+    ``offsets[i * K + k]``) differs from window ``(i - 1, k)``; for ``i = 0`` from
+    ``prev_boxes[k]`` (values at ``prev_offsets[k]`` in ``prev_data``)."""
+    n_snaps, n_sheets = boxes.shape[0], boxes.shape[1]
+    for i in range(n_snaps):
+        for k in range(n_sheets):
+            if i == 0:
+                pb, pd, po = prev_boxes[k], prev_data, prev_offsets[k]
+            else:
+                pb, pd, po = boxes[i - 1, k], data, offsets[(i - 1) * n_sheets + k]
+            b = boxes[i, k]
+            same = pb[0] == b[0] and pb[1] == b[1] and pb[2] == b[2] and pb[3] == b[3]
+            if same:
+                o = offsets[i * n_sheets + k]
+                for j in range(b[2] * b[3]):
+                    if data[o + j] != pd[po + j]:
+                        same = False
+                        break
+            out[i, k] = not same
 
 
 @numba.njit(cache=True, nogil=True)

@@ -3,7 +3,9 @@
 Times are Unix times (``log_time = publish_time = time_origin + step * dt``, ns). Positions
 are in the local frame ``map`` (origin and CRS in the ``run`` metadata). "Tick" below = every
 ``logs.viewer_every``-th step and the last step; metrics, images and the ring drawing are
-written at ticks (images: at the snapshots nearest to them). The vehicle's motion (``/tf``,
+written at ticks (images: at the snapshots nearest to them, and a sheet's image only where
+the sheet changed since its image before: a viewer shows the last image of a topic, which is
+then the sheet at every tick). The vehicle's motion (``/tf``,
 ``/location/*``) has a record at every step (at :data:`MOTION_HZ` of data time when steps are
 shorter: ``motion_every`` in the ``run`` metadata), so a viewer animates it smoothly, and the
 estimated path is written at every snapshot step (``logs.snapshot_every``, also at level
@@ -26,7 +28,9 @@ topic                   schema                          content, rate
                                                         at ticks
 ``/events``             JSON ``mcan.Event``             each scale switch and wraparound
 ``/activity/scale<k>``  ``foxglove.RawImage`` mono8     sheet ``k``, ``255 * a / peak`` (the bump is
-                                                        white), row 0 = north edge, at ticks
+                                                        white), row 0 = north edge, at the first tick
+                                                        and each tick where the sheet changed (the
+                                                        image before a tick is the sheet then)
 ``/activity/peak``      JSON ``mcan.ActivityPeak``      the peaks that scale the images, at ticks
 ``/activity/values``    protobuf ``mcan.ActivityBlock``  exact float32 activity (bump windows, ring)
                                                         of every snapshot, one message per block
@@ -196,6 +200,7 @@ class McapSink:
         self._ring_lines: list[bytes] = []
         self._canvas_size = 0
         self._image_fields: list[bytes] = []
+        self._last_image: SnapshotBatch | None = None  # the snapshot of the images written last
         self._steps_written = 0
 
     # ----------------------------------------------------------------------------------------
@@ -374,15 +379,17 @@ class McapSink:
             data_key = pb.varint(_DATA << 3 | 2) + pb.varint(n * n)  # the pixels follow
             self._image_fields = [pb.field_bytes(_FRAME_ID, f"sheet{k}".encode()) + data_key for k in range(m)]
             self._canvas_size = n
-        canvas = t.images(peaks)
+        changed = t.changed(self._last_image)  # a sheet that did not move keeps the image before
+        self._last_image = t.last()
+        canvas = iter(t.images(peaks, changed))
         head = RawImage(width=n, height=n, encoding="mono8", step=n).SerializeToString()  # after the timestamp
         times = meta.step_ns(t.steps).tolist()
         ring_peaks = t.ring.max(axis=1).tolist() if t.ring.shape[1] else [0.0] * len(t)
         scenes = self._ring_scenes(t.ring, t.est_x, t.est_y, times)
         for i, (step, ns) in enumerate(zip(t.steps.tolist(), times, strict=True)):
             stamp = pb.timestamp(_IMAGE_STAMP, ns) + head  # + frame_id and data, encoded directly
-            for k in range(m):
-                self._add(f"/activity/scale{k}", ns, b"".join((stamp, self._image_fields[k], canvas[i * m + k].data)))
+            for k in np.flatnonzero(changed[i]).tolist():
+                self._add(f"/activity/scale{k}", ns, b"".join((stamp, self._image_fields[k], next(canvas).data)))
             self._add("/activity/peak", ns, json.dumps(
                 {"step": step, "peak": peaks[i].tolist(), "ring_peak": float(ring_peaks[i])}).encode())
             self._add("/hd_ring", ns, scenes[i])

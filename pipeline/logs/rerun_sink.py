@@ -247,26 +247,6 @@ def _split_pieces(values: np.ndarray, rows: np.ndarray, cols: np.ndarray, h0: np
         o += rows[w] * nc
 
 
-@numba.njit(cache=True, nogil=True)
-def _differs(box: np.ndarray, values: np.ndarray, offsets: np.ndarray, prev_box: np.ndarray,
-             prev_values: np.ndarray, out: np.ndarray) -> None:
-    """``out[i]``: window ``i`` (``box[i]`` = row0, col0, rows, cols; ``values[offsets[i]:offsets[i + 1]]``)
-    differs from window ``i - 1`` (window 0: from ``prev_box``, ``prev_values``) in its box or a value."""
-    for i in range(box.shape[0]):
-        if i == 0:
-            pb, pv = prev_box, prev_values
-        else:
-            pb, pv = box[i - 1], values[offsets[i - 1] : offsets[i]]
-        same = pb[0] == box[i, 0] and pb[1] == box[i, 1] and pb[2] == box[i, 2] and pb[3] == box[i, 3]
-        if same:
-            o = offsets[i]
-            for j in range(offsets[i + 1] - o):
-                if values[o + j] != pv[j]:
-                    same = False
-                    break
-        out[i] = not same
-
-
 def _ring_windows(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per snapshot (row of ``rings``, shape ``(m, n)``), the first neuron of the ring's active
     run and the run's values as ``(m, 1, W)`` windows (``W`` = the longest run; a window wraps
@@ -473,7 +453,7 @@ class RerunSink:
         self._path: list[np.ndarray] = []
         self._geo_path: list[np.ndarray] = []
         self._pieces_shown: dict[tuple[int, int], bool] = {}  # (sheet, piece): drawn at the last row
-        self._windows_shown: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # sheet: its box and values drawn last
+        self._last_snapshot: SnapshotBatch | None = None  # the last snapshot written (its windows are shown)
         self._to_lonlat: Any = None
         self._segments = 0
         self._chunks: list[Chunk] = []
@@ -616,11 +596,13 @@ class RerunSink:
         torus, :func:`torus_pieces`), the ring's activity, its polar curve and the heading arrow."""
         steps = t.steps
         idx = self._idx(steps)
+        changed = t.changed(self._last_snapshot)  # a sheet that did not move is drawn as before
+        self._last_snapshot = t.last()
         data, starts = t.by_sheet()
         for k in range(t.n_sheets):
             box = np.column_stack((t.row0[:, k], t.col0[:, k], t.rows[:, k], t.cols[:, k]))
             values = data[starts[k] : starts[k + 1]]  # sheet k's windows, snapshot by snapshot
-            new = self._new_windows(k, box, values)  # a sheet that did not move is drawn as before
+            new = changed[:, k]
             if not new.any():
                 continue
             if not new.all():
@@ -663,21 +645,6 @@ class RerunSink:
         h = t.est_heading
         self._put("/hd_ring/view/heading", idx,
                   rc.column(_D["vectors"], rc.vectors(1.45 * np.column_stack((np.cos(h), np.sin(h))))))
-
-    def _new_windows(self, k: int, box: np.ndarray, values: np.ndarray) -> np.ndarray:
-        """Which of sheet ``k``'s windows (``(S, 4)`` boxes ``row0, col0, rows, cols``, their
-        ``values`` one after the other) differ from the one before (the first: from the one
-        drawn last). Only one sheet moves at a step, so most windows are the one before, which
-        the viewer shows until the next row (its latest-at query): those get no row."""
-        sizes = box[:, 2] * box[:, 3]
-        offsets = np.zeros(len(box) + 1, np.int64)
-        np.cumsum(sizes, out=offsets[1:])
-        prev_box, prev_values = self._windows_shown.get(k, (np.full(4, -1, np.int64), values[:0]))
-        new = np.empty(len(box), np.bool_)
-        _differs(np.ascontiguousarray(box, np.int64), values, offsets, prev_box, prev_values, new)
-        if len(box):
-            self._windows_shown[k] = (box[-1].astype(np.int64), values[offsets[-2] :].copy())
-        return new
 
     # ----------------------------------------------------------------------------------------
     def on_finish(self, result: TrackResult | None, error: BaseException | None = None) -> None:
