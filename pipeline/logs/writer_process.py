@@ -62,6 +62,12 @@ EXIT_TIMEOUT_S = 10.0
 WRITER_NICE = 10
 
 
+def _pickled(op: str, arg: Any) -> memoryview:
+    """The call ``(op, arg)`` as :meth:`Connection.send` pickles it, at protocol 5 (a numpy
+    array's data goes into the pickle in one copy instead of two)."""
+    return ForkingPickler.dumps((op, arg), protocol=pickle.HIGHEST_PROTOCOL)
+
+
 class _Writer:
     """A writer process and the parent's end of its pipe."""
 
@@ -81,11 +87,11 @@ class _Writer:
 
     def send(self, op: str, arg: Any) -> None:
         """Send ``(op, arg)``; :meth:`answer` waits for what it gives."""
-        self.send_pickled(op, ForkingPickler.dumps((op, arg)))
+        self.send_pickled(op, _pickled(op, arg))
 
     def send_pickled(self, op: str, message: bytes | memoryview) -> None:
-        """Send a call ``op`` already pickled (``ForkingPickler.dumps((op, arg))``: what
-        :meth:`Connection.recv` unpickles), so that one block pickled once goes to every writer."""
+        """Send a call ``op`` already pickled (:func:`_pickled`: what :meth:`Connection.recv`
+        unpickles), so that one block pickled once goes to every writer."""
         try:
             self.conn.send_bytes(message)
         except OSError as exc:
@@ -191,7 +197,7 @@ class ProcessSinks:
         for w, arg in zip(writers, args, strict=True):
             try:
                 if id(arg) not in pickled:
-                    pickled[id(arg)] = ForkingPickler.dumps((op, arg))
+                    pickled[id(arg)] = _pickled(op, arg)
                 w.send_pickled(op, pickled[id(arg)])
                 sent.append(w)
             except RuntimeError as exc:
