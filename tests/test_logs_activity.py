@@ -61,11 +61,12 @@ def test_select_concat_and_sheet_order(recorded: tuple) -> None:
     assert packed.select(np.zeros(len(packed), bool)) is None
     both = SnapshotBatch.concat([part, packed.select(~keep)])  # type: ignore[list-item]
     assert sorted(both.steps.tolist()) == packed.steps.tolist() and both.data.size == packed.data.size
-    data, starts = packed.by_sheet()
     snaps = packed.snapshots()
     for k in range(packed.n_sheets):
-        expect = np.concatenate([s.crops[k][2].ravel() for s in snaps])
-        np.testing.assert_array_equal(data[starts[k] : starts[k + 1]], expect)
+        box, values = packed.sheet_windows(k, keep)
+        chosen_k = [s.crops[k] for s, kept in zip(snaps, keep, strict=True) if kept]
+        assert box.tolist() == [[r0, c0, *a.shape] for r0, c0, a in chosen_k]
+        np.testing.assert_array_equal(values, np.concatenate([a.ravel() for _, _, a in chosen_k]))
 
 
 def test_changed_windows_are_those_that_differ_from_the_snapshot_before(recorded: tuple) -> None:

@@ -203,15 +203,17 @@ class SnapshotBatch:
             out[0] = True
         return out
 
-    def by_sheet(self) -> tuple[NDArray[np.float32], Ints]:
-        """:attr:`data` sheet by sheet (then snapshot by snapshot, row by row), and where each
-        sheet's values start, ``(K + 1,)``."""
-        sizes = self.rows * self.cols  # (S, K)
-        sheet_starts = np.zeros(self.n_sheets + 1, np.int64)
-        np.cumsum(sizes.sum(axis=0), out=sheet_starts[1:])
-        out = np.empty_like(self.data)
-        _sheet_major(self.data, self.offsets, sheet_starts, sizes.shape[0], out)
-        return out, sheet_starts
+    def sheet_windows(self, k: int, keep: NDArray[np.bool_]) -> tuple[Ints, NDArray[np.float32]]:
+        """Sheet ``k``'s windows at the snapshots where ``keep`` (``(S,)``) is true: their boxes
+        ``(n, 4)`` (row0, col0, rows, cols) and their values one after the other, row by row."""
+        at = np.flatnonzero(keep)
+        box = np.column_stack((self.row0[at, k], self.col0[at, k], self.rows[at, k], self.cols[at, k])).astype(np.int64)
+        windows = at * self.n_sheets + k
+        starts = self.offsets[windows]
+        sizes = box[:, 2] * box[:, 3]
+        out = np.empty(int(sizes.sum()), self.data.dtype)
+        _gather(self.data, starts, sizes, out)
+        return box, out
 
 
 @numba.njit(cache=True, nogil=True)
@@ -239,18 +241,14 @@ def _changed(boxes: Ints, data: NDArray[np.float32], offsets: Ints, prev_boxes: 
 
 
 @numba.njit(cache=True, nogil=True)
-def _sheet_major(data: NDArray[np.float32], offsets: Ints, sheet_starts: Ints, n_snaps: int,
-                 out: NDArray[np.float32]) -> None:
-    """Copy the windows of ``data`` (snapshot-major: window ``i * K + k`` at ``offsets[i * K + k]``)
-    sheet by sheet into ``out`` (sheet ``k``'s windows, snapshot by snapshot, from ``sheet_starts[k]``)."""
-    n_sheets = sheet_starts.size - 1
-    for k in range(n_sheets):
-        o = sheet_starts[k]
-        for i in range(n_snaps):
-            w = i * n_sheets + k
-            for j in range(offsets[w], offsets[w + 1]):
-                out[o] = data[j]
-                o += 1
+def _gather(data: NDArray[np.float32], starts: Ints, sizes: Ints, out: NDArray[np.float32]) -> None:
+    """Copy ``data[starts[i]:starts[i] + sizes[i]]`` for each ``i``, one after the other, into ``out``."""
+    o = 0
+    for i in range(starts.size):
+        s = starts[i]
+        for j in range(sizes[i]):
+            out[o + j] = data[s + j]
+        o += sizes[i]
 
 
 @numba.njit(cache=True, nogil=True)

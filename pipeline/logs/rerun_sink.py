@@ -454,6 +454,7 @@ class RerunSink:
         self._geo_path: list[np.ndarray] = []
         self._pieces_shown: dict[tuple[int, int], bool] = {}  # (sheet, piece): drawn at the last row
         self._last_snapshot: SnapshotBatch | None = None  # the last snapshot written (its windows are shown)
+        self._closed: rr.RecordingStream | None = None
         self._to_lonlat: Any = None
         self._segments = 0
         self._chunks: list[Chunk] = []
@@ -598,16 +599,11 @@ class RerunSink:
         idx = self._idx(steps)
         changed = t.changed(self._last_snapshot)  # a sheet that did not move is drawn as before
         self._last_snapshot = t.last()
-        data, starts = t.by_sheet()
         for k in range(t.n_sheets):
-            box = np.column_stack((t.row0[:, k], t.col0[:, k], t.rows[:, k], t.cols[:, k]))
-            values = data[starts[k] : starts[k + 1]]  # sheet k's windows, snapshot by snapshot
             new = changed[:, k]
             if not new.any():
                 continue
-            if not new.all():
-                values = values[np.repeat(new, box[:, 2] * box[:, 3])]
-                box = box[new]
+            box, values = t.sheet_windows(k, new)  # sheet k's new windows, snapshot by snapshot
             pieces = torus_pieces(*box.T, values.astype(self.dtype, copy=False), t.size)
             at = steps[new]
             for p, piece in enumerate(pieces):
@@ -670,3 +666,4 @@ class RerunSink:
                 _STUCK.append(rec)  # a writer that cannot write: disconnect() would wait for it forever
                 raise
             rec.disconnect()
+            self._closed = rec  # dropped with the sink (its clean-up then runs after the file is finished)

@@ -405,9 +405,11 @@ def serve(conn: Connection) -> None:
                 _answer(conn)
             elif op in ("finish", "last"):
                 block, (result, error) = (arg[0], arg[1:]) if op == "last" else (None, arg)
-                problems, sinks = _last(sinks, block, result, _rebuilt(error)), []
+                done, sinks = sinks, []
+                problems = _last(done, block, result, _rebuilt(error))
                 stderr.done()
                 _answer(conn, [_sendable(p) for p in problems])
+                del done  # the finished sinks go once the run has its answer (Rerun's stream cleans up then)
             else:
                 raise ValueError(f"logs: unknown writer call {op!r}")
         except Exception as exc:  # handed to the parent, which ends the run with it
