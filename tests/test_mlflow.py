@@ -299,10 +299,10 @@ def test_a_run_whose_processes_are_both_gone_is_killed_by_the_next_run(tmp_path:
     uri = store(tmp_path / "mlflow.db")
     proc = _start_pipeline(tmp_path, *SLOW_RUN, f"tracking.uri={uri}", f"hydra.run.dir={tmp_path / 'run'}",
                            session=True)
-    os.killpg(proc.pid, signal.SIGKILL)  # the run's whole process group ...
-    proc.communicate(timeout=60)
     record = json.loads((tmp_path / "run" / RECORD).read_text())
-    _kill_recorder(record)  # ... and its recorder (in a session of its own): nothing is left to close the run
+    _kill_recorder(record)  # its recorder (in a session of its own) first, so that nothing sees the run end ...
+    os.killpg(proc.pid, signal.SIGKILL)  # ... then the run's whole process group: nothing is left to close the run
+    proc.communicate(timeout=60)
     (dead,) = runs_of(uri)
     assert dead.info.status == "RUNNING"
     c = client(uri)
