@@ -9,7 +9,9 @@ tracker alone (``tracker.run`` on the whole drive), snapshot every 10 steps: ``f
 ``.rrd``, activity snapshots) and
 ``light`` (MCAP + ``.rrd``, no activity), and the driver with a sink that writes nothing
 (``no sink``: what is left at the level without any file). Each case is timed ``--repeats`` times, the cases
-interleaved, and the best time is kept (a shared 2-core machine; the median is printed too).
+interleaved, and the best time is kept (a shared 2-core machine; the median is printed too);
+``paired`` is the median over the repeats of each one's time over the tracker alone's in the same
+round (``logging_overhead_*_paired``), which the machine's changes of speed move less.
 The sinks write in processes of their own (one per file) while the tracker tracks, so the wall time counts
 what the second core hides; the CPU time of both processes (all threads: the writer, Rerun's
 encoder) is reported beside it as ``cpu ratio``. ``logging_busy_core_slowdown`` says how far the second core
@@ -154,10 +156,13 @@ def measure(repeats: int, k: int, config: TrackerConfig) -> dict[str, dict[str, 
                       "mcap_mb": _size_mb(folder / "run.mcap"), "rrd_mb": _size_mb(folder / "run.rrd")}
     base = rows["off"]["best_s"]
     cpu_base = rows["off"]["cpu_best_s"]
-    for r in rows.values():
+    for name, r in rows.items():
         r["ratio"] = r["best_s"] / base
         r["cpu_ratio"] = r["cpu_best_s"] / cpu_base
         r["overhead_ms"] = (r["best_s"] - base) * 1e3
+        # each repeat over the tracker alone of the same round (a second or so before): the machine's
+        # speed, which changes for seconds at a time, is then about the same in both
+        r["paired_median"] = float(np.median(np.array(times[name]) / np.array(times["off"])))
     rows["off"]["n_steps"] = float(drive.n_steps)
     return rows
 
@@ -217,14 +222,17 @@ def main() -> int:
     print(f"KITTI 00: {n} steps, shipped multiscale tracker ({network}), snapshot every {args.snapshot_every} steps, "
           f"best of {args.repeats}; "
           f"load average (1, 5, 15 min) before {load[:3]}, after {load[3:]} on {os.cpu_count()} cores")
-    print(f"{'case':24s} {'best ms':>8s} {'median':>8s} {'ratio':>6s} {'+ms':>7s} {'cpu ratio':>9s} "
+    print(f"{'case':24s} {'best ms':>8s} {'median':>8s} {'ratio':>6s} {'paired':>6s} {'+ms':>7s} {'cpu ratio':>9s} "
           f"{'mcap MB':>8s} {'rrd MB':>7s}")
     for name, r in rows.items():
         print(f"{name:24s} {r['best_s'] * 1e3:8.1f} {r['median_s'] * 1e3:8.1f} {r['ratio']:6.2f} "
-              f"{r['overhead_ms']:7.1f} {r['cpu_ratio']:9.2f} {r['mcap_mb']:8.2f} {r['rrd_mb']:7.2f}")
+              f"{r['paired_median']:6.2f} {r['overhead_ms']:7.1f} {r['cpu_ratio']:9.2f} {r['mcap_mb']:8.2f} "
+              f"{r['rrd_mb']:7.2f}")
     keys = {
         "logging_overhead_full": rows["full"]["ratio"],
         "logging_overhead_light": rows["light"]["ratio"],
+        "logging_overhead_full_paired": rows["full"]["paired_median"],
+        "logging_overhead_light_paired": rows["light"]["paired_median"],
         "logging_overhead_full_cpu": rows["full"]["cpu_ratio"],
         "logging_overhead_light_cpu": rows["light"]["cpu_ratio"],
         "logging_full_mcap_mb": rows["full"]["mcap_mb"],
