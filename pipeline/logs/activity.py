@@ -173,13 +173,12 @@ class SnapshotBatch:
         return out
 
     def last(self) -> SnapshotBatch:
-        """The last snapshot, as a batch of one (what :meth:`changed` compares the next batch's first with)."""
-        keep = np.zeros(len(self), np.bool_)
-        keep[-1] = True
-        out = self.select(keep)
-        assert out is not None
-        return SnapshotBatch(out.steps, out.row0, out.col0, out.rows, out.cols, out.data.copy(), out.ring.copy(),
-                             out.est_x, out.est_y, out.est_heading, out.size)
+        """The last snapshot, as a batch of one with data of its own (what :meth:`changed`
+        compares the next batch's first with)."""
+        start = self.offsets[-self.n_sheets - 1]
+        return SnapshotBatch(self.steps[-1:], self.row0[-1:], self.col0[-1:], self.rows[-1:], self.cols[-1:],
+                             self.data[start:].copy(), self.ring[-1:].copy(), self.est_x[-1:], self.est_y[-1:],
+                             self.est_heading[-1:], self.size)
 
     def changed(self, before: SnapshotBatch | None) -> NDArray[np.bool_]:
         """Per snapshot and sheet, ``(S, K)``: whether the sheet's window differs (in its box or a
@@ -189,18 +188,17 @@ class SnapshotBatch:
         out = np.ones(self.rows.shape, np.bool_)
         if len(self) == 0:
             return out
-        prev = before if before is not None and len(before) else None
-        if prev is None:  # compared with nothing: the first snapshot's windows are all new
-            prev = self.select(np.arange(len(self)) == 0)
-            assert prev is not None
-        last = len(prev) - 1
+        first_new = before is None or len(before) == 0
+        prev = self if first_new else before
+        assert prev is not None
+        last = 0 if first_new else len(prev) - 1  # with nothing before, the first is compared with itself ...
         boxes = np.stack((self.row0, self.col0, self.rows, self.cols), axis=-1).astype(np.int64)
         pbox = np.stack((prev.row0[last], prev.col0[last], prev.rows[last], prev.cols[last]), axis=-1).astype(np.int64)
         k = self.n_sheets
         poff = prev.offsets[last * k : (last + 1) * k + 1]
         _changed(boxes, self.data, self.offsets, pbox, prev.data, poff, out)
-        if before is None or len(before) == 0:
-            out[0] = True
+        if first_new:
+            out[0] = True  # ... and is new all the same
         return out
 
     def sheet_windows(self, k: int, keep: NDArray[np.bool_]) -> tuple[Ints, NDArray[np.float32]]:

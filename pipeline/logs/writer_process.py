@@ -309,11 +309,6 @@ def _answer(conn: Connection, value: Any = None, error: BaseException | None = N
         _gone()
 
 
-def _finish(sinks: Sequence[Sink], result: TrackResult | None, error: BaseException | None) -> list[BaseException]:
-    """Finish every sink with the run's ``result`` and ``error``; what they raised."""
-    return _last(sinks, None, result, error)
-
-
 def _last(sinks: Sequence[Sink], block: StepBlock | None, result: TrackResult | None,
           error: BaseException | None) -> list[BaseException]:
     """Write the last ``block`` (if any) with every sink and finish it with the run's ``result``
@@ -394,7 +389,7 @@ def serve(conn: Connection) -> None:
                         sink.on_start(meta, drive)
                         sinks.append(sink)
                 except BaseException as exc:
-                    _finish(sinks, None, exc)
+                    _last(sinks, None, None, exc)
                     sinks = []
                     stderr.done()
                     raise
